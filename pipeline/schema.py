@@ -1,0 +1,361 @@
+"""The shard sample contract (DESIGN.md §3): one WebDataset sample = one frame pair.
+
+Everything that writes or reads a shard goes through this module: member names,
+encodings, the JSON metadata, and ``validate``.
+
+Conventions
+-----------
+* G = 2 frames: ``f0`` is the target frame (time t), ``f1`` the source frame.
+* N = 6 cameras in a ring ordered clockwise seen from above (x forward, y left,
+  z up): front, front-right, back-right, back, back-left, front-left.
+* ``T_a_b`` maps points in frame b to frame a.  ``E[n] = T_ego_cam[n]``
+  (camera -> ego), ``T_world_ego[g]`` (ego at frame g -> world).
+* Camera frame: x right, y down, z forward (OpenCV).
+* Depth is metres along the optical axis (z), 0 = no measurement.
+
+Members of sample ``<key>``
+---------------------------
+``<key>.json``                 metadata (see ``FramePair.meta_json``)
+``<key>.f{g}.{n}.jpg``         RGB uint8, JPEG
+``<key>.f{g}.{n}.depth.png``   sparse LiDAR depth, uint16 PNG, metres x 256
+``<key>.f{g}.{n}.prior.png``   relative inverse depth prior, uint16 PNG, [0, 1] x 65535
+``<key>.f{g}.{n}.sky.png``     sky mask, uint8 PNG, 255 = sky
+``<key>.{n}.occ.png``          self-occlusion mask, uint8 PNG, 255 = ego body (invalid)
+
+All members but the JSON and the images are optional; a member set is
+all-or-nothing per kind (every frame/camera or none).
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+SCHEMA_VERSION = 1
+G = 2
+N = 6
+DEPTH_SCALE = 256.0  # uint16 depth PNG = metres * 256
+DEPTH_MAX_STORABLE = 65535 / DEPTH_SCALE  # 255.99 m
+PRIOR_SCALE = 65535.0
+JPEG_QUALITY = 95
+
+CAMERA_RINGS: dict[str, tuple[str, ...]] = {
+    "nuscenes": ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT"),
+    "ddad": ("CAMERA_01", "CAMERA_06", "CAMERA_08", "CAMERA_09", "CAMERA_07", "CAMERA_05"),
+    "synthetic": ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT"),
+}
+
+OPTIONAL_KINDS = ("depth", "prior", "sky", "occ")
+_KEY_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
+
+
+class ShardSchemaError(ValueError):
+    """A sample breaks the shard contract.  ``key`` and ``member`` name where."""
+
+    def __init__(self, key: str, member: str, message: str):
+        self.key = key
+        self.member = member
+        super().__init__(f"sample {key!r}, member {member!r}: {message}")
+
+
+def image_member(g: int, n: int) -> str:
+    return f"f{g}.{n}.jpg"
+
+
+def depth_member(g: int, n: int) -> str:
+    return f"f{g}.{n}.depth.png"
+
+
+def prior_member(g: int, n: int) -> str:
+    return f"f{g}.{n}.prior.png"
+
+
+def sky_member(g: int, n: int) -> str:
+    return f"f{g}.{n}.sky.png"
+
+
+def occ_member(n: int) -> str:
+    return f"{n}.occ.png"
+
+
+def make_key(dataset: str, scene: str, timestamp: int | str) -> str:
+    """``<dataset>-<scene>-<tgt timestamp>`` with anything but [A-Za-z0-9_-] replaced by '_'.
+
+    WebDataset splits keys at the first dot, so no dots survive.
+    """
+    clean = lambda s: re.sub(r"[^A-Za-z0-9_\-]", "_", str(s))  # noqa: E731
+    return f"{clean(dataset)}-{clean(scene)}-{clean(timestamp)}"
+
+
+@dataclass
+class FramePair:
+    """One training sample, in numpy, at training resolution.
+
+    images       uint8   [G,N,H,W,3] RGB
+    K            float64 [G,N,3,3]   pixels, adjusted for crop and resize
+    E            float64 [N,4,4]     T_ego_cam (camera -> ego), metres
+    T_world_ego  float64 [G,4,4]     ego -> world per frame, metres
+    depth        float32 [G,N,H,W]   metres along z, 0 = none  (optional)
+    prior        float32 [G,N,H,W]   relative inverse depth in [0,1] (optional)
+    sky          bool    [G,N,H,W]   True = sky (optional)
+    occ          bool    [N,H,W]     True = ego-vehicle body (optional)
+    """
+
+    key: str
+    dataset: str
+    scene: str
+    timestamps: tuple[int, int]  # microseconds (or frame index for synthetic), (target, source)
+    cameras: tuple[str, ...]
+    images: np.ndarray
+    K: np.ndarray
+    E: np.ndarray
+    T_world_ego: np.ndarray
+    depth_range: tuple[float, float] = (0.1, 80.0)
+    depth: np.ndarray | None = None
+    prior: np.ndarray | None = None
+    sky: np.ndarray | None = None
+    occ: np.ndarray | None = None
+    extra: dict = field(default_factory=dict)  # free-form, JSON-serialisable (e.g. source tokens)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(H, W) in pixels."""
+        return int(self.images.shape[2]), int(self.images.shape[3])
+
+    def meta_json(self) -> dict:
+        h, w = self.image_size
+        return {
+            "schema_version": SCHEMA_VERSION,
+            "key": self.key,
+            "dataset": self.dataset,
+            "scene": self.scene,
+            "timestamps": [int(t) for t in self.timestamps],
+            "cameras": list(self.cameras),
+            "image_size": [h, w],
+            "K": np.asarray(self.K, dtype=np.float64).tolist(),
+            "E": np.asarray(self.E, dtype=np.float64).tolist(),
+            "T_world_ego": np.asarray(self.T_world_ego, dtype=np.float64).tolist(),
+            "depth_range": [float(self.depth_range[0]), float(self.depth_range[1])],
+            "members": [k for k in OPTIONAL_KINDS if getattr(self, k) is not None],
+            "extra": self.extra,
+        }
+
+
+# ----------------------------------------------------------------------------- ring order
+
+
+def optical_axis_yaw(E: np.ndarray) -> np.ndarray:
+    """Yaw (radians, CCW from ego +x, seen from above) of each camera's optical axis.  E [N,4,4] -> [N]."""
+    z_axis = np.asarray(E)[:, :3, 2]  # camera +z expressed in ego
+    return np.arctan2(z_axis[:, 1], z_axis[:, 0])
+
+
+def check_ring(E: np.ndarray, key: str = "?", member: str = "json:E") -> None:
+    """Raise ShardSchemaError unless the cameras form a clockwise ring seen from above.
+
+    Clockwise from above = yaw strictly decreasing around the ring: walking from
+    camera n to n+1 (mod N) turns right, and the turns add up to exactly one
+    full circle.
+    """
+    yaw = optical_axis_yaw(E)
+    steps = [(yaw[(i + 1) % len(yaw)] - yaw[i] + math.pi) % (2 * math.pi) - math.pi for i in range(len(yaw))]
+    if any(s >= 0 for s in steps) or not math.isclose(sum(steps), -2 * math.pi, abs_tol=1e-3):
+        deg = ", ".join(f"{math.degrees(y):.1f}" for y in yaw)
+        raise ShardSchemaError(
+            key, member, f"cameras do not form a clockwise ring seen from above (optical-axis yaw in degrees: {deg}); "
+            "expected front, front-right, back-right, back, back-left, front-left"
+        )
+
+
+# ----------------------------------------------------------------------------- encode / decode
+
+
+def _png(arr: np.ndarray, key: str, member: str) -> bytes:
+    ok, buf = cv2.imencode(".png", arr)
+    if not ok:
+        raise ShardSchemaError(key, member, "PNG encoding failed")
+    return buf.tobytes()
+
+
+def encode_depth(depth: np.ndarray) -> np.ndarray:
+    """metres float [H,W] -> uint16 (metres*256, rounded, 0 = none; beyond 255.99 m -> 0)."""
+    d = np.where(np.isfinite(depth) & (depth > 0) & (depth <= DEPTH_MAX_STORABLE), depth, 0.0)
+    return np.round(d * DEPTH_SCALE).astype(np.uint16)
+
+
+def encode_sample(s: FramePair) -> dict[str, bytes]:
+    """FramePair -> {member: bytes} with ``__key__``; validates first."""
+    validate(s)
+    out: dict[str, bytes] = {"__key__": s.key, "json": json.dumps(s.meta_json(), sort_keys=True).encode()}
+    for g in range(G):
+        for n in range(N):
+            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(s.images[g, n], cv2.COLOR_RGB2BGR),
+                                   [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            if not ok:
+                raise ShardSchemaError(s.key, image_member(g, n), "JPEG encoding failed")
+            out[image_member(g, n)] = buf.tobytes()
+            if s.depth is not None:
+                out[depth_member(g, n)] = _png(encode_depth(s.depth[g, n]), s.key, depth_member(g, n))
+            if s.prior is not None:
+                p = np.round(np.clip(s.prior[g, n], 0.0, 1.0) * PRIOR_SCALE).astype(np.uint16)
+                out[prior_member(g, n)] = _png(p, s.key, prior_member(g, n))
+            if s.sky is not None:
+                out[sky_member(g, n)] = _png(s.sky[g, n].astype(np.uint8) * 255, s.key, sky_member(g, n))
+    if s.occ is not None:
+        for n in range(N):
+            out[occ_member(n)] = _png(s.occ[n].astype(np.uint8) * 255, s.key, occ_member(n))
+    return out
+
+
+def _decode_png(raw: dict, key: str, member: str, dtype) -> np.ndarray:
+    try:
+        buf = raw[member]
+    except KeyError:
+        raise ShardSchemaError(key, member, "member missing") from None
+    arr = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        raise ShardSchemaError(key, member, "PNG does not decode")
+    if arr.dtype != dtype or arr.ndim != 2:
+        raise ShardSchemaError(key, member, f"expected single-channel {np.dtype(dtype).name}, got {arr.dtype} {arr.shape}")
+    return arr
+
+
+def decode_image(buf: bytes, key: str, member: str) -> np.ndarray:
+    """JPEG bytes -> uint8 [H,W,3] RGB."""
+    arr = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
+    if arr is None:
+        raise ShardSchemaError(key, member, "JPEG does not decode")
+    return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+
+
+def decode_sample(raw: dict) -> FramePair:
+    """{member: bytes} (as WebDataset yields it, ``__key__`` included) -> validated FramePair.
+
+    Decoding is explicit per member: nothing is ever unpickled.
+    """
+    key = raw.get("__key__", "?")
+    if "json" not in raw:
+        raise ShardSchemaError(key, "json", "member missing")
+    try:
+        meta = json.loads(raw["json"])
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ShardSchemaError(key, "json", f"not valid JSON ({e})") from None
+    for field_name in ("schema_version", "dataset", "scene", "timestamps", "cameras", "image_size", "K", "E",
+                       "T_world_ego", "depth_range"):
+        if field_name not in meta:
+            raise ShardSchemaError(key, f"json:{field_name}", "field missing")
+    if meta["schema_version"] != SCHEMA_VERSION:
+        raise ShardSchemaError(key, "json:schema_version", f"{meta['schema_version']} != supported {SCHEMA_VERSION}")
+    images = []
+    for g in range(G):
+        for n in range(N):
+            m = image_member(g, n)
+            if m not in raw:
+                raise ShardSchemaError(key, m, "member missing")
+            images.append(decode_image(raw[m], key, m))
+    shapes = {im.shape for im in images}
+    if len(shapes) != 1:
+        raise ShardSchemaError(key, image_member(0, 0), f"images differ in shape: {sorted(shapes)}")
+    h, w = images[0].shape[:2]
+    present = set(meta.get("members", []))
+
+    def stack(kind, member_fn, dtype, convert):
+        if kind not in present:
+            return None
+        arrs = []
+        for g in range(G):
+            for n in range(N):
+                a = _decode_png(raw, key, member_fn(g, n), dtype)
+                if a.shape != (h, w):
+                    raise ShardSchemaError(key, member_fn(g, n), f"size {a.shape} differs from the image size {(h, w)}")
+                arrs.append(convert(a))
+        return np.stack(arrs).reshape(G, N, h, w)
+
+    depth = stack("depth", depth_member, np.uint16, lambda a: a.astype(np.float32) / DEPTH_SCALE)
+    prior = stack("prior", prior_member, np.uint16, lambda a: a.astype(np.float32) / PRIOR_SCALE)
+    sky = stack("sky", sky_member, np.uint8, lambda a: a > 127)
+    occ = None
+    if "occ" in present:
+        occ = np.stack([_decode_png(raw, key, occ_member(n), np.uint8) for n in range(N)])
+        if occ.shape[1:] != (h, w):
+            raise ShardSchemaError(key, occ_member(0), f"size {occ.shape[1:]} differs from the image size {(h, w)}")
+        occ = occ > 127
+    s = FramePair(
+        key=key, dataset=meta["dataset"], scene=meta["scene"], timestamps=tuple(meta["timestamps"]),
+        cameras=tuple(meta["cameras"]), images=np.stack(images).reshape(G, N, h, w, 3),
+        K=np.asarray(meta["K"], dtype=np.float64), E=np.asarray(meta["E"], dtype=np.float64),
+        T_world_ego=np.asarray(meta["T_world_ego"], dtype=np.float64), depth_range=tuple(meta["depth_range"]),
+        depth=depth, prior=prior, sky=sky, occ=occ, extra=meta.get("extra", {}),
+    )
+    if list(meta["image_size"]) != [h, w]:
+        raise ShardSchemaError(key, "json:image_size", f"{meta['image_size']} but images are {h}x{w}")
+    validate(s)
+    return s
+
+
+# ----------------------------------------------------------------------------- validate
+
+
+def _shape(key: str, member: str, arr, expected: tuple, dtype_kind: str | None = None) -> None:
+    if arr is None:
+        raise ShardSchemaError(key, member, "missing")
+    arr = np.asarray(arr)
+    if arr.shape != expected:
+        raise ShardSchemaError(key, member, f"shape {arr.shape}, expected {expected}")
+    if dtype_kind and arr.dtype.kind not in dtype_kind:
+        raise ShardSchemaError(key, member, f"dtype {arr.dtype}, expected kind {dtype_kind!r}")
+    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        raise ShardSchemaError(key, member, "contains non-finite values")
+
+
+def _rigid(key: str, member: str, T: np.ndarray) -> None:
+    R = T[..., :3, :3]
+    eye = np.broadcast_to(np.eye(3), R.shape)
+    if not np.allclose(R @ np.swapaxes(R, -1, -2), eye, atol=1e-4) or not np.allclose(np.linalg.det(R), 1.0, atol=1e-4):
+        raise ShardSchemaError(key, member, "rotation part is not a proper rotation")
+    if not np.allclose(T[..., 3, :], [0, 0, 0, 1], atol=1e-9):
+        raise ShardSchemaError(key, member, "last row is not [0, 0, 0, 1]")
+
+
+def validate(s: FramePair) -> None:
+    """Raise ShardSchemaError (naming key and member) unless ``s`` meets the contract."""
+    key = s.key
+    if not isinstance(key, str) or not _KEY_RE.match(key):
+        raise ShardSchemaError(str(key), "__key__", "key must match [A-Za-z0-9_-]+ (no dots: WebDataset splits keys there)")
+    if s.images is None or np.asarray(s.images).ndim != 5:
+        raise ShardSchemaError(key, image_member(0, 0), f"images must be [G,N,H,W,3], got {getattr(s.images, 'shape', None)}")
+    h, w = s.image_size
+    _shape(key, image_member(0, 0), s.images, (G, N, h, w, 3), "u")
+    if s.images.dtype != np.uint8:
+        raise ShardSchemaError(key, image_member(0, 0), f"dtype {s.images.dtype}, expected uint8")
+    if len(s.cameras) != N:
+        raise ShardSchemaError(key, "json:cameras", f"{len(s.cameras)} cameras, expected {N}")
+    expected_ring = CAMERA_RINGS.get(s.dataset)
+    if expected_ring is not None and tuple(s.cameras) != expected_ring:
+        raise ShardSchemaError(key, "json:cameras", f"{list(s.cameras)} is not the {s.dataset} ring {list(expected_ring)}")
+    _shape(key, "json:K", s.K, (G, N, 3, 3), "f")
+    K = np.asarray(s.K)
+    if not (np.all(K[..., 0, 0] > 0) and np.all(K[..., 1, 1] > 0) and np.allclose(K[..., 2, :], [0, 0, 1])):
+        raise ShardSchemaError(key, "json:K", "not a pinhole intrinsic matrix (fx, fy > 0, last row [0, 0, 1])")
+    _shape(key, "json:E", s.E, (N, 4, 4), "f")
+    _rigid(key, "json:E", np.asarray(s.E))
+    _shape(key, "json:T_world_ego", s.T_world_ego, (G, 4, 4), "f")
+    _rigid(key, "json:T_world_ego", np.asarray(s.T_world_ego))
+    check_ring(np.asarray(s.E), key)
+    lo, hi = s.depth_range
+    if not (0 < lo < hi):
+        raise ShardSchemaError(key, "json:depth_range", f"{s.depth_range} is not 0 < min < max")
+    if s.depth is not None:
+        _shape(key, depth_member(0, 0), s.depth, (G, N, h, w), "f")
+        if np.any(np.asarray(s.depth) < 0):
+            raise ShardSchemaError(key, depth_member(0, 0), "negative depth")
+    if s.prior is not None:
+        _shape(key, prior_member(0, 0), s.prior, (G, N, h, w), "f")
+    if s.sky is not None:
+        _shape(key, sky_member(0, 0), s.sky, (G, N, h, w), "b")
+    if s.occ is not None:
+        _shape(key, occ_member(0), s.occ, (N, h, w), "b")

@@ -1,0 +1,1 @@
+"""Dataset sources: each turns a dataset (or the synthetic world) into FramePairs."""
