@@ -1,0 +1,517 @@
+"""Losses of Semi-SMD (paper §III-D, DESIGN.md §6).
+
+Readings of the paper taken here
+--------------------------------
+* Reprojection: ``lambda_l1 * L1 + (1 - lambda_l1) * (1 - SSIM) / 2`` with
+  ``lambda_l1 = 0.2``: the paper's lambda weighs the **L1** term (its equation puts
+  lambda_l1 on ``||I_tgt - Lambda(I_src)||_1`` and ``1 - lambda_l1`` on SSIM), so SSIM
+  gets 0.8, close to Monodepth2's 0.85.  3x3 SSIM as Monodepth2 (reflection pad,
+  3x3 average pool).
+* Balance: ``L = l1 L_d + l2 sg|L_d|/sg|L_curv| L_curv + l3 sg|L_d|/sg|L_rep| L_rep
+  + l4 sg|L_d|/sg|L_seg| L_seg`` with ``l1 = l2 = 0.5`` (depth, curvature) and
+  ``l3 = l4 = 3`` (reprojection, semantic), in the order the paper's equation lists
+  the four terms.  With the depth loss switched off, or skipped because no sample of
+  the batch has LiDAR, the anchor ``|L_d|`` is 1.
+* Sparse depth loss: DESIGN.md §6, ``|d_gt - d_pred| / D_max`` over LiDAR pixels with
+  ``D_min < d_gt < D_max`` (the paper's eq. writes the reciprocals of inverse depths,
+  i.e. depths), mean over pixels, summed over the scales.
+* Every scale's prediction is upsampled to the full resolution first (Monodepth2),
+  bilinearly with ``align_corners=False`` (a scale-s map's pixel covers 2^s x 2^s
+  full-resolution pixels).  All losses are summed over scales.
+* Reprojection: the source frame (f1) is warped into the target frame (f0) with the
+  target depth and ``T_cam`` (target camera -> source camera), per camera.  A pixel
+  counts when it is not sky in the target, not ego body, inside the source image, and
+  does not land on sky or ego body in the source (the paper masks both images).
+* Semantic loss: at scale 0 only (the paper's L_seg has no sum over scales; SAM is the
+  expensive part).  The same validity mask is applied to the target image and to the
+  warped source before the SAM encoder, so masked areas agree by construction and the
+  loss does not depend on how SAM pads its input.
+
+All photometric, log and normalisation arithmetic runs in float32 with autocast off,
+whatever dtype the model produced (bf16 on GPU).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Callable, Mapping
+
+import torch
+import torch.nn.functional as F
+
+from semismd.geometry import inverse_warp
+
+__all__ = [
+    "ssim",
+    "dssim",
+    "photometric_error",
+    "sparse_depth_loss",
+    "curvature",
+    "curvature_loss",
+    "normalize_median_mad",
+    "reprojection_loss",
+    "semantic_loss",
+    "balance_losses",
+    "LossConfig",
+    "SemiSMDLoss",
+    "LOSS_NAMES",
+]
+
+LOSS_NAMES = ("depth", "curvature", "reprojection", "semantic")
+
+_C1 = 0.01**2
+_C2 = 0.03**2
+
+
+def _fp32(x: torch.Tensor) -> torch.Tensor:
+    return x if x.dtype in (torch.float32, torch.float64) else x.float()
+
+
+def _no_autocast(device: torch.device):
+    return torch.autocast(device_type=device.type, enabled=False)
+
+
+def _window_filter(x: torch.Tensor, window: str) -> torch.Tensor:
+    """3x3 local mean [B,C,H,W] with reflection padding (no edge repeat, like torch 'reflect')."""
+    xp = F.pad(x, (1, 1, 1, 1), mode="reflect")
+    if window == "box":
+        return F.avg_pool2d(xp, 3, 1)
+    if window == "gaussian":
+        # Sampled Gaussian, sigma 1.5, normalised: kornia.metrics.ssim's window for size 3.
+        g = torch.exp(-torch.tensor([1.0, 0.0, 1.0], dtype=x.dtype, device=x.device) ** 2 / (2 * 1.5**2))
+        g = g / g.sum()
+        C = x.shape[1]
+        k = (g[:, None] * g[None, :]).expand(C, 1, 3, 3)
+        return F.conv2d(xp, k, groups=C)
+    raise ValueError(f"ssim: window must be 'box' or 'gaussian', got {window!r}")
+
+
+def ssim(x: torch.Tensor, y: torch.Tensor, window: str = "box") -> torch.Tensor:
+    """Per-pixel 3x3 SSIM **map** [B,C,H,W] of images x, y [B,C,H,W] in [0, 1].
+
+    ``window='box'``: Monodepth2's SSIM (reflection pad 1, 3x3 average pool, C1 = 0.01^2,
+    C2 = 0.03^2).  ``window='gaussian'``: the 3-tap sigma-1.5 Gaussian window of
+    ``kornia.metrics.ssim(x, y, 3, eps=0)``.  Computed in float32, autocast off.
+    """
+    if x.shape != y.shape or x.dim() != 4:
+        raise ValueError(f"ssim: x {tuple(x.shape)} and y {tuple(y.shape)} must be equal [B, C, H, W]")
+    with _no_autocast(x.device):
+        x, y = _fp32(x), _fp32(y)
+        mu_x = _window_filter(x, window)
+        mu_y = _window_filter(y, window)
+        sigma_x = _window_filter(x * x, window) - mu_x * mu_x
+        sigma_y = _window_filter(y * y, window) - mu_y * mu_y
+        sigma_xy = _window_filter(x * y, window) - mu_x * mu_y
+        num = (2 * mu_x * mu_y + _C1) * (2 * sigma_xy + _C2)
+        den = (mu_x * mu_x + mu_y * mu_y + _C1) * (sigma_x + sigma_y + _C2)
+        return num / den
+
+
+def dssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Structural dissimilarity ``clamp((1 - SSIM) / 2, 0, 1)`` [B,C,H,W] (Monodepth2's SSIM output)."""
+    return ((1.0 - ssim(x, y)) / 2.0).clamp(0.0, 1.0)
+
+
+def photometric_error(target: torch.Tensor, warped: torch.Tensor, l1_weight: float = 0.2) -> torch.Tensor:
+    """Per-pixel ``l1_weight * |t - w| + (1 - l1_weight) * (1 - SSIM)/2``, channel mean -> [B,1,H,W] fp32."""
+    with _no_autocast(target.device):
+        t, w = _fp32(target), _fp32(warped)
+        l1 = (t - w).abs().mean(1, keepdim=True)
+        return l1_weight * l1 + (1.0 - l1_weight) * dssim(t, w).mean(1, keepdim=True)
+
+
+def _upsample(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """[M,1,h,w] -> [M,1,H,W] bilinear, align_corners=False (identity when already that size)."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(sum(x*mask)/max(sum(mask), 1), sum(mask))."""
+    count = mask.sum()
+    return (x * mask).sum() / count.clamp_min(1.0), count
+
+
+def sparse_depth_loss(depth_preds: list[torch.Tensor], depth_gt: torch.Tensor,
+                      depth_range: torch.Tensor) -> torch.Tensor:
+    """Sparse LiDAR depth loss (DESIGN.md §6), summed over scales.
+
+    Args:
+        depth_preds: list over scales of [M,1,h_s,w_s] predicted depth, metres.
+        depth_gt: [M,1,H,W] LiDAR depth, metres, 0 = none.
+        depth_range: [M,2] (D_min, D_max) metres per image.
+    Returns:
+        scalar fp32: ``sum_s mean_{D_min < gt < D_max} |gt - up(pred_s)| / D_max``.
+        Zero (with a graph) when no pixel is valid; the caller reports that as skipped.
+    """
+    with _no_autocast(depth_gt.device):
+        gt = _fp32(depth_gt)
+        M = gt.shape[0]
+        if depth_range.shape != (M, 2):
+            raise ValueError(f"sparse_depth_loss: depth_range must be [M={M}, 2], got {tuple(depth_range.shape)}")
+        dmin = depth_range[:, 0].float().reshape(M, 1, 1, 1)
+        dmax = depth_range[:, 1].float().reshape(M, 1, 1, 1)
+        valid = ((gt > dmin) & (gt < dmax)).float()
+        total = gt.new_zeros(())
+        for pred in depth_preds:
+            p = _upsample(_fp32(pred), gt.shape[-2:])
+            err, _ = _masked_mean((gt - p).abs() / dmax, valid)
+            total = total + err
+        return total
+
+
+def normalize_median_mad(x: torch.Tensor, mask: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Per image ``(x - median) / mean|x - median|`` over the masked pixels; x, mask [M,1,H,W] -> [M,1,H,W].
+
+    Invariant to ``x -> a x + b`` for a > 0.  An image with no valid pixel gets zeros.
+    """
+    M = x.shape[0]
+    flat = x.reshape(M, -1)
+    m = mask.reshape(M, -1) > 0.5
+    nan = torch.full_like(flat, float("nan"))
+    med = torch.nanmedian(torch.where(m, flat, nan), dim=1, keepdim=True).values
+    med = torch.nan_to_num(med, nan=0.0)
+    dev = (flat - med).abs() * m
+    mad = dev.sum(1, keepdim=True) / m.sum(1, keepdim=True).clamp_min(1)
+    return ((flat - med) / (mad + eps) * m).reshape_as(x)
+
+
+def curvature(x: torch.Tensor, t: int) -> torch.Tensor:
+    """Paper's t-step curvature ``C_t = grad_t(grad_t x)``, ``grad_t x(y,u) = x(y,u) - x(y+t,u+t)``.
+
+    x [M,C,H,W] -> [M,C,H-2t,W-2t]: ``x(y,u) - 2 x(y+t,u+t) + x(y+2t,u+2t)``.
+    """
+    H, W = x.shape[-2:]
+    if H <= 2 * t or W <= 2 * t:
+        raise ValueError(f"curvature: image {H}x{W} too small for step t={t}")
+    return (x[..., : H - 2 * t, : W - 2 * t] - 2 * x[..., t : H - t, t : W - t] + x[..., 2 * t :, 2 * t :])
+
+
+def curvature_loss(depth_preds: list[torch.Tensor], prior: torch.Tensor, mask: torch.Tensor,
+                   steps: int = 3) -> torch.Tensor:
+    """Curvature loss against the world-model prior (paper §III-D), summed over scales and t = 1..steps.
+
+    Args:
+        depth_preds: list over scales of [M,1,h_s,w_s] predicted depth, metres (> 0).
+        prior: [M,1,H,W] relative inverse depth prior (any positive-scale affine map of it).
+        mask: [M,1,H,W] 1 = usable pixel (not sky, not ego body).
+    Returns:
+        scalar fp32.  Both inverse depths are normalised per image by median and mean
+        absolute deviation over the mask, so the loss is invariant to ``prior -> a prior + b``
+        (a > 0); mean L1 of the curvatures over pixels whose three taps are all unmasked.
+    """
+    with _no_autocast(prior.device):
+        pr = _fp32(prior)
+        mk = (_fp32(mask) > 0.5).float()
+        prior_n = normalize_median_mad(pr, mk)
+        total = pr.new_zeros(())
+        for pred in depth_preds:
+            inv = 1.0 / _upsample(_fp32(pred), pr.shape[-2:]).clamp_min(1e-6)
+            inv_n = normalize_median_mad(inv, mk)
+            for t in range(1, steps + 1):
+                diff = (curvature(inv_n, t) - curvature(prior_n, t)).abs()
+                H, W = mk.shape[-2:]
+                m = mk[..., : H - 2 * t, : W - 2 * t] * mk[..., t : H - t, t : W - t] * mk[..., 2 * t :, 2 * t :]
+                err, _ = _masked_mean(diff, m)
+                total = total + err
+        return total
+
+
+def reprojection_loss(tgt_image: torch.Tensor, src_image: torch.Tensor, depth_preds: list[torch.Tensor],
+                      K_tgt: torch.Tensor, K_src: torch.Tensor, T_src_tgt: torch.Tensor,
+                      tgt_mask: torch.Tensor | None = None, src_mask: torch.Tensor | None = None,
+                      l1_weight: float = 0.2) -> tuple[torch.Tensor, list[dict]]:
+    """Photometric reprojection loss, summed over scales.
+
+    Args:
+        tgt_image, src_image: [M,3,H,W] in [0, 1] (M = cameras x samples).
+        depth_preds: list over scales of [M,1,h_s,w_s] target depth, metres.
+        K_tgt, K_src: [M,3,3] at (H, W).  T_src_tgt: [M,4,4] target camera -> source camera.
+        tgt_mask, src_mask: [M,1,H,W] 1 = usable (not sky / not ego body) in each image.
+        l1_weight: lambda_l1 (0.2 in the paper), weight of the L1 term.
+    Returns:
+        (scalar fp32, per-scale list of {"warped" [M,3,H,W], "valid" [M,1,H,W]}) where
+        valid = in view, in front, usable in the target and landing on usable source pixels.
+    """
+    with _no_autocast(tgt_image.device):
+        tgt = _fp32(tgt_image)
+        src = _fp32(src_image)
+        H, W = tgt.shape[-2:]
+        M = tgt.shape[0]
+        tmask = tgt.new_ones(M, 1, H, W) if tgt_mask is None else (_fp32(tgt_mask) > 0.5).float()
+        # Warp the source's "unusable" indicator along with the image; it only gates (thresholded), so
+        # its gradient is irrelevant and it is detached.
+        src_bad = None if src_mask is None else (1.0 - (_fp32(src_mask) > 0.5).float())
+        total = tgt.new_zeros(())
+        per_scale = []
+        for pred in depth_preds:
+            d = _upsample(_fp32(pred), (H, W))
+            stacked = src if src_bad is None else torch.cat([src, src_bad], 1)
+            warped_all, in_view = inverse_warp(stacked, d, _fp32(K_tgt), _fp32(K_src), _fp32(T_src_tgt))
+            warped = warped_all[:, :3]
+            valid = in_view * tmask
+            if src_bad is not None:
+                valid = valid * (warped_all[:, 3:].detach() < 0.5).float()
+            err, _ = _masked_mean(photometric_error(tgt, warped, l1_weight), valid)
+            total = total + err
+            per_scale.append({"warped": warped, "valid": valid})
+        return total, per_scale
+
+
+def semantic_loss(tgt_image: torch.Tensor, warped_src: torch.Tensor, valid: torch.Tensor,
+                  sam_encoder: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+    """L1 between frozen SAM features of the target and of the warped source (paper's L_seg).
+
+    Args:
+        tgt_image, warped_src: [M,3,H,W] in [0, 1]; valid [M,1,H,W] (detached mask).
+        sam_encoder: images [M,3,H,W] -> features [M,C,h,w]; frozen (no trainable parameters).
+    Both images are multiplied by the same mask first.  The target's features are computed
+    without a graph; the warped source's with one, so the gradient reaches the warp (depth,
+    pose) through the encoder's activations but never updates the encoder.
+    """
+    if isinstance(sam_encoder, torch.nn.Module) and any(p.requires_grad for p in sam_encoder.parameters()):
+        raise ValueError("semantic_loss: sam_encoder has trainable parameters; the SAM encoder must be frozen")
+    m = valid.detach()
+    with torch.no_grad():
+        f_tgt = sam_encoder(tgt_image * m)
+    f_src = sam_encoder(warped_src * m)
+    if f_tgt.shape != f_src.shape:
+        raise ValueError(f"semantic_loss: encoder gave {tuple(f_tgt.shape)} vs {tuple(f_src.shape)}")
+    with _no_autocast(f_src.device):
+        return (_fp32(f_tgt) - _fp32(f_src)).abs().mean()
+
+
+def balance_losses(losses: Mapping[str, torch.Tensor], weights: Mapping[str, float], anchor: str = "depth",
+                   eps: float = 1e-12) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Balanced total ``L = w_a L_a + sum_i w_i sg(|L_a|) / sg(|L_i|) L_i`` (paper's total loss).
+
+    Args:
+        losses: name -> scalar loss (only the active ones).  weights: name -> lambda.
+        anchor: the name of the anchor loss (the sparse depth loss); when it is not in
+            ``losses`` (switched off or skipped) the anchor magnitude is 1.
+    Returns:
+        (total scalar, effective multiplier per loss as detached tensors: ``w_a`` for the anchor,
+        ``w_i |L_a| / |L_i|`` for the others).  sg = detach: the multipliers carry no gradient.
+    """
+    missing = [k for k in losses if k not in weights]
+    if missing:
+        raise ValueError(f"balance_losses: no weight for {missing}")
+    if anchor in losses:
+        a = losses[anchor].detach().float().abs()
+    else:
+        a = None
+    total = None
+    used: dict[str, torch.Tensor] = {}
+    for name, value in losses.items():
+        v = value.float()
+        if name == anchor:
+            factor = torch.as_tensor(float(weights[name]), device=v.device)
+        else:
+            mag = v.detach().abs().clamp_min(eps)
+            factor = float(weights[name]) * ((a if a is not None else 1.0) / mag)
+        term = factor * v
+        total = term if total is None else total + term
+        used[name] = factor.detach() if torch.is_tensor(factor) else torch.tensor(factor)
+    if total is None:
+        raise ValueError("balance_losses: no loss to balance")
+    return total, used
+
+
+@dataclass
+class LossConfig:
+    """Switches and weights of the Semi-SMD loss (defaults: the paper)."""
+
+    use_depth: bool = True
+    use_curvature: bool = True
+    use_reprojection: bool = True
+    use_semantic: bool = True
+    weight_depth: float = 0.5          # lambda_1
+    weight_curvature: float = 0.5      # lambda_2
+    weight_reprojection: float = 3.0   # lambda_3
+    weight_semantic: float = 3.0       # lambda_4
+    balance: bool = True               # False: plain weighted sum (for experiments)
+    l1_weight: float = 0.2             # lambda_l1 of the reprojection loss (weight of L1)
+    num_scales: int = 4                # scales 0..num_scales-1 of the depth pyramid used
+    curvature_steps: int = 3           # T in the paper
+    semantic_scales: int = 1           # scales warped for the semantic loss (paper: scale 0)
+
+    def __post_init__(self):
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.type in ("bool", bool) and not isinstance(v, bool):
+                raise ValueError(f"LossConfig.{f.name} must be a bool, got {v!r}")
+        for name in ("weight_depth", "weight_curvature", "weight_reprojection", "weight_semantic"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"LossConfig.{name} must be a number >= 0, got {v!r}")
+        if not (0.0 <= self.l1_weight <= 1.0):
+            raise ValueError(f"LossConfig.l1_weight must be in [0, 1], got {self.l1_weight!r}")
+        for name, lo in (("num_scales", 1), ("curvature_steps", 1), ("semantic_scales", 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"LossConfig.{name} must be an int >= {lo}, got {v!r}")
+        if self.semantic_scales > self.num_scales:
+            raise ValueError(f"LossConfig.semantic_scales ({self.semantic_scales}) > num_scales ({self.num_scales})")
+        if not any(self.enabled().values()):
+            raise ValueError("LossConfig: every loss is switched off")
+
+    def enabled(self) -> dict[str, bool]:
+        return {"depth": self.use_depth, "curvature": self.use_curvature,
+                "reprojection": self.use_reprojection, "semantic": self.use_semantic}
+
+    def weights(self) -> dict[str, float]:
+        return {"depth": float(self.weight_depth), "curvature": float(self.weight_curvature),
+                "reprojection": float(self.weight_reprojection), "semantic": float(self.weight_semantic)}
+
+
+_REQUIRED_BATCH = ("images", "K")
+
+
+class SemiSMDLoss:
+    """The Semi-SMD training loss on the batch and model-output dicts of docs/ARCHITECTURE.md.
+
+    ``loss_fn(outputs, batch, sam_encoder=None) -> (total, terms)``:
+
+    * ``outputs["depth"]``: list of >= num_scales tensors [B,G,N,1,h_s,w_s] metres;
+      ``outputs["T_cam"]`` [B,N,4,4] target camera -> source camera (f0 -> f1).
+    * ``batch``: images [B,G,N,3,H,W], K [B,G,N,3,3], depth/prior/sky [B,G,N,1,H,W],
+      occ [B,N,1,H,W], has_depth/has_prior/has_sky/has_occ [B] bool, depth_range [B,2].
+    * ``sam_encoder``: images [M,3,H,W] -> frozen features; required when the semantic loss is on.
+
+    Sparse depth and curvature cover both frames of every sample that has the input;
+    reprojection and semantic warp f1 into f0.  ``terms`` (all tensors detached):
+    ``terms[name]`` unweighted value of each computed loss, ``terms["weight/" + name]``
+    the multiplier applied (after balancing), ``terms["total"]``, ``terms["skipped"]``
+    the losses switched on but not computed because no sample had the input
+    (``"depth"``: no LiDAR pixel in range; ``"curvature"``: no prior), ``terms["disabled"]``
+    the losses switched off, ``terms["anchor"]`` the |L_d| used for balancing (1 if absent).
+    If every loss is skipped the total is a zero that still depends on the prediction,
+    so ``backward()`` works (and DDP sees every output used).
+    """
+
+    def __init__(self, cfg: LossConfig | None = None):
+        self.cfg = cfg if cfg is not None else LossConfig()
+
+    def __call__(self, outputs: Mapping, batch: Mapping, sam_encoder=None):
+        cfg = self.cfg
+        for k in _REQUIRED_BATCH:
+            if k not in batch:
+                raise KeyError(f"SemiSMDLoss: batch has no {k!r}")
+        if "depth" not in outputs:
+            raise KeyError("SemiSMDLoss: outputs have no 'depth'")
+        images = batch["images"]
+        if images.dim() != 6:
+            raise ValueError(f"SemiSMDLoss: batch['images'] must be [B,G,N,3,H,W], got {tuple(images.shape)}")
+        B, G, N, _, H, W = images.shape
+        if G != 2:
+            raise ValueError(f"SemiSMDLoss: expected G=2 frames (target, source), got {G}")
+        preds = list(outputs["depth"])
+        if len(preds) < cfg.num_scales:
+            raise ValueError(f"SemiSMDLoss: outputs['depth'] has {len(preds)} scales, config wants {cfg.num_scales}")
+        preds = preds[: cfg.num_scales]
+        for s, p in enumerate(preds):
+            if p.dim() != 6 or tuple(p.shape[:4]) != (B, G, N, 1):
+                raise ValueError(f"SemiSMDLoss: outputs['depth'][{s}] must be [B={B},G={G},N={N},1,h,w], "
+                                 f"got {tuple(p.shape)}")
+        dev = images.device
+
+        def flag(name: str) -> torch.Tensor:
+            # The loader always sets the has_* flags; a missing flag is a broken batch, not "absent".
+            if name not in batch:
+                raise KeyError(f"SemiSMDLoss: batch has no {name!r} (docs/ARCHITECTURE.md batch contract)")
+            v = torch.as_tensor(batch[name])
+            if v.numel() != B:
+                raise ValueError(f"SemiSMDLoss: batch[{name!r}] must be [B={B}] bool, got {tuple(v.shape)}")
+            return v.to(device=dev, dtype=torch.bool).reshape(B)
+
+        # usable [B,G,N,1,H,W]: not sky, not ego body
+        usable = torch.ones(B, G, N, 1, H, W, device=dev)
+        if "sky" in batch:
+            usable = usable * (1.0 - (_fp32(batch["sky"]) > 0.5).float())
+        if "occ" in batch:
+            usable = usable * (1.0 - (_fp32(batch["occ"]) > 0.5).float())[:, None]
+
+        losses: dict[str, torch.Tensor] = {}
+        skipped: list[str] = []
+        enabled = cfg.enabled()
+
+        if enabled["depth"]:
+            for k in ("depth", "depth_range"):
+                if k not in batch:
+                    raise KeyError(f"SemiSMDLoss: depth loss on but batch has no {k!r}")
+            sel = flag("has_depth")
+            gt = batch["depth"][sel]
+            dr = batch["depth_range"][sel]
+            count = 0
+            if sel.any():
+                g = _fp32(gt)
+                dmin = dr[:, 0].float().reshape(-1, 1, 1, 1, 1, 1)
+                dmax = dr[:, 1].float().reshape(-1, 1, 1, 1, 1, 1)
+                count = int(((g > dmin) & (g < dmax)).sum())
+            if count == 0:
+                skipped.append("depth")
+            else:
+                Mb = gt.shape[0] * G * N
+                losses["depth"] = sparse_depth_loss(
+                    [p[sel].reshape(Mb, 1, *p.shape[-2:]) for p in preds],
+                    gt.reshape(Mb, 1, H, W),
+                    dr.float()[:, None].expand(-1, G * N, 2).reshape(Mb, 2))
+
+        if enabled["curvature"]:
+            if "prior" not in batch:
+                raise KeyError("SemiSMDLoss: curvature loss on but batch has no 'prior'")
+            sel = flag("has_prior")
+            if not sel.any():
+                skipped.append("curvature")
+            else:
+                Mb = int(sel.sum()) * G * N
+                losses["curvature"] = curvature_loss(
+                    [p[sel].reshape(Mb, 1, *p.shape[-2:]) for p in preds],
+                    batch["prior"][sel].reshape(Mb, 1, H, W),
+                    usable[sel].reshape(Mb, 1, H, W), steps=cfg.curvature_steps)
+
+        if enabled["reprojection"] or enabled["semantic"]:
+            if "T_cam" not in outputs:
+                raise KeyError("SemiSMDLoss: photometric losses on but outputs have no 'T_cam'")
+            if enabled["semantic"] and sam_encoder is None:
+                raise ValueError("SemiSMDLoss: semantic loss is on but no sam_encoder was given "
+                                 "(pass model.sam_features, or set use_semantic=False)")
+            M = B * N
+            K = batch["K"]
+            tgt = images[:, 0].reshape(M, 3, H, W)
+            src = images[:, 1].reshape(M, 3, H, W)
+            T = outputs["T_cam"].reshape(M, 4, 4)
+            tgt_preds = [p[:, 0].reshape(M, 1, *p.shape[-2:]) for p in preds]
+            n_warp = cfg.num_scales if enabled["reprojection"] else cfg.semantic_scales
+            rep, per_scale = reprojection_loss(
+                tgt, src, tgt_preds[:n_warp], K[:, 0].reshape(M, 3, 3), K[:, 1].reshape(M, 3, 3), T,
+                tgt_mask=usable[:, 0].reshape(M, 1, H, W), src_mask=usable[:, 1].reshape(M, 1, H, W),
+                l1_weight=cfg.l1_weight)
+            if enabled["reprojection"]:
+                losses["reprojection"] = rep
+            if enabled["semantic"]:
+                sem = tgt.new_zeros((), dtype=torch.float32)
+                for s in range(cfg.semantic_scales):
+                    sem = sem + semantic_loss(_fp32(tgt), per_scale[s]["warped"], per_scale[s]["valid"],
+                                              sam_encoder)
+                losses["semantic"] = sem
+
+        weights = cfg.weights()
+        anchor = losses["depth"].detach().float().abs() if "depth" in losses else torch.ones((), device=dev)
+        if losses:
+            if cfg.balance:
+                total, used = balance_losses(losses, weights, anchor="depth")
+            else:
+                total = sum(weights[k] * v.float() for k, v in losses.items())
+                used = {k: torch.tensor(weights[k]) for k in losses}
+        else:
+            # Everything skipped: a zero that depends on the prediction, so backward() and DDP work.
+            total = sum(p.float().sum() for p in preds) * 0.0
+            used = {}
+        terms: dict = {k: v.detach() for k, v in losses.items()}
+        terms.update({f"weight/{k}": v for k, v in used.items()})
+        terms["total"] = total.detach()
+        terms["anchor"] = anchor
+        terms["skipped"] = skipped
+        terms["disabled"] = [k for k, on in enabled.items() if not on]
+        return total, terms

@@ -1,0 +1,355 @@
+"""semismd.losses against closed forms, scipy, kornia and exact synthetic geometry."""
+import math
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from scipy.ndimage import uniform_filter
+
+from semismd import geometry as geo
+from semismd import losses as L
+
+torch.set_num_threads(1)
+
+
+# ----------------------------------------------------------------------------------------- SSIM
+def _ssim_scipy(x, y):
+    """Monodepth2 SSIM with scipy: 3x3 mean filter, 'mirror' = torch reflection padding (no edge repeat)."""
+    f = lambda a: uniform_filter(a, size=(1, 1, 3, 3), mode="mirror")
+    mx, my = f(x), f(y)
+    sx, sy, sxy = f(x * x) - mx * mx, f(y * y) - my * my, f(x * y) - mx * my
+    c1, c2 = 0.01**2, 0.03**2
+    return ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sx + sy + c2))
+
+
+def test_ssim_box_matches_scipy_reference_everywhere():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 3, 16, 21, generator=g, dtype=torch.float64)
+    y = (x + 0.2 * torch.rand(2, 3, 16, 21, generator=g, dtype=torch.float64)).clamp(0, 1)
+    ref = _ssim_scipy(x.numpy(), y.numpy())
+    np.testing.assert_allclose(L.ssim(x, y).numpy(), ref, atol=1e-10)  # borders included
+    np.testing.assert_allclose(L.dssim(x, y).numpy(), np.clip((1 - ref) / 2, 0, 1), atol=1e-10)
+    assert L.dssim(x, x).abs().max() < 1e-12
+
+
+def test_ssim_gaussian_window_matches_kornia():
+    import kornia
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(2, 3, 16, 21, generator=g)
+    y = (x * 0.7 + 0.3 * torch.rand(2, 3, 16, 21, generator=g))
+    ref = kornia.metrics.ssim(x, y, 3, eps=0.0)
+    # same reflect padding, same window: the whole map, float32 rounding tolerance
+    assert (L.ssim(x, y, window="gaussian") - ref).abs().max() < 1e-5
+    # the box (Monodepth2) window differs from kornia's Gaussian: they must not be confused
+    assert (L.ssim(x, y, window="box") - ref).abs().max() > 1e-3
+
+
+def test_photometric_error_weights_l1_by_lambda():
+    x = torch.rand(1, 3, 8, 8, generator=torch.Generator().manual_seed(2))
+    y = torch.rand(1, 3, 8, 8, generator=torch.Generator().manual_seed(3))
+    l1 = (x - y).abs().mean(1, keepdim=True)
+    d = L.dssim(x, y).mean(1, keepdim=True)
+    assert torch.allclose(L.photometric_error(x, y, 0.2), 0.2 * l1 + 0.8 * d, atol=1e-7)
+    assert torch.allclose(L.photometric_error(x, y, 1.0), l1, atol=1e-7)
+
+
+# ------------------------------------------------------------------------------- reprojection
+def _plane_pair(H=48, W=72):
+    """A textured plane seen by two cameras; target made from the source with OpenCV's homography warp."""
+    K = torch.tensor([[60.0, 0, (W - 1) / 2], [0, 60.0, (H - 1) / 2], [0, 0, 1]], dtype=torch.float64)[None]
+    n = np.array([0.0, -0.15, 1.0])
+    n /= np.linalg.norm(n)
+    d = 6.0
+    aa = np.array([0.0, 0.03, 0.0])
+    t = np.array([0.3, 0.0, -0.2])
+    R = cv2.Rodrigues(aa)[0]
+    Kn = K[0].numpy()
+    Hmat = Kn @ (R + np.outer(t, n) / d) @ np.linalg.inv(Kn)
+    rng = np.random.default_rng(0)
+    src = np.clip(cv2.resize(rng.random((H // 3, W // 3, 3)).astype(np.float32), (W, H),
+                             interpolation=cv2.INTER_CUBIC), 0, 1)
+    tgt = cv2.warpPerspective(src, Hmat, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
+    rays = np.linalg.inv(Kn) @ geo.pixel_grid(H, W, dtype=torch.float64).numpy()
+    depth = torch.from_numpy((d / (n @ rays)).reshape(1, 1, H, W)).float()
+    to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1)[None].float()
+    return to_t(tgt), to_t(src), depth, K.float(), torch.from_numpy(aa).float(), torch.from_numpy(t).float()
+
+
+def test_reprojection_exact_plane_far_below_perturbed_pose():
+    tgt, src, depth, K, aa, t = _plane_pair()
+    exact, _ = L.reprojection_loss(tgt, src, [depth], K, K, geo.pose_vec_to_mat(aa[None], t[None]))
+    for daa, dt in (([0, 0.02, 0], [0, 0, 0]), ([0, 0, 0], [0.15, 0, 0]), ([0.01, 0, 0.01], [0, 0.1, 0])):
+        bad, _ = L.reprojection_loss(tgt, src, [depth], K, K,
+                                     geo.pose_vec_to_mat((aa + torch.tensor(daa))[None], (t + torch.tensor(dt))[None]))
+        assert bad > 10 * exact, (float(bad), float(exact))
+    assert exact < 5e-3
+
+
+def _synthetic_batch(B=1, H=48, W=80, seed=0):
+    from pipeline.sources.synthetic import SyntheticSpec, SyntheticWorld
+    world = SyntheticWorld(1, B + 1, H, W, seed=seed, lidar_beams=16, lidar_azimuth_steps=256)
+    renders = [world.render(SyntheticSpec(0, b + 1)) for b in range(B)]
+    f = lambda a, dt=torch.float32: torch.from_numpy(np.ascontiguousarray(a)).to(dt)
+    batch = {
+        "images": torch.stack([f(r.pair.images).permute(0, 1, 4, 2, 3) / 255.0 for r in renders]),
+        "K": torch.stack([f(r.pair.K) for r in renders]),
+        "E": torch.stack([f(r.pair.E) for r in renders]),
+        "T_world_ego": torch.stack([f(r.pair.T_world_ego, torch.float64) for r in renders]),
+        "depth": torch.stack([f(r.pair.depth)[:, :, None] for r in renders]),
+        "prior": torch.stack([f(r.pair.prior)[:, :, None] for r in renders]),
+        "sky": torch.stack([f(r.pair.sky)[:, :, None] for r in renders]),
+        "occ": torch.zeros(B, 6, 1, H, W),
+        "has_depth": torch.ones(B, dtype=torch.bool), "has_prior": torch.ones(B, dtype=torch.bool),
+        "has_sky": torch.ones(B, dtype=torch.bool), "has_occ": torch.zeros(B, dtype=torch.bool),
+        "depth_range": torch.tensor([[0.1, 80.0]] * B),
+    }
+    dense = torch.stack([f(r.depth)[:, :, None] for r in renders])  # [B,G,N,1,H,W], inf = sky
+    dense = torch.where(torch.isfinite(dense), dense, torch.full_like(dense, 80.0)).clamp(0.1, 80.0)
+    T_src_tgt = geo.invert_se3(batch["T_world_ego"][:, 1]) @ batch["T_world_ego"][:, 0]
+    T_cam = geo.camera_motion_from_ego(T_src_tgt, batch["E"].double()).float()
+    return batch, dense, T_src_tgt.float(), T_cam
+
+
+def _outputs(dense, T_cam, scales=4):
+    B, G, N, _, H, W = dense.shape
+    flat = dense.reshape(B * G * N, 1, H, W)
+    depth = [torch.nn.functional.interpolate(flat, scale_factor=0.5**s, mode="area").reshape(
+        B, G, N, 1, H >> s, W >> s) if s else dense for s in range(scales)]
+    return {"depth": depth, "T_cam": T_cam}
+
+
+def test_reprojection_synthetic_world_exact_depth_and_pose():
+    batch, dense, T_src_tgt, T_cam = _synthetic_batch()
+    B, G, N, _, H, W = batch["images"].shape
+    tgt = batch["images"][:, 0].reshape(N, 3, H, W)
+    src = batch["images"][:, 1].reshape(N, 3, H, W)
+    K0, K1 = batch["K"][:, 0].reshape(N, 3, 3), batch["K"][:, 1].reshape(N, 3, 3)
+    notsky = 1 - batch["sky"]
+    depth0 = [dense[:, 0].reshape(N, 1, H, W)]
+    args = dict(tgt_mask=notsky[:, 0].reshape(N, 1, H, W), src_mask=notsky[:, 1].reshape(N, 1, H, W))
+    exact, per_scale = L.reprojection_loss(tgt, src, depth0, K0, K1, T_cam.reshape(N, 4, 4), **args)
+    assert per_scale[0]["valid"].mean() > 0.3
+    # perturb the ego motion by 0.3 m forward (a plausible pose-net error) and by 1 degree of yaw
+    for daa, dt in (([0, 0, 0], [0.3, 0, 0]), ([0, 0, math.radians(1.0)], [0, 0, 0])):
+        P = geo.pose_vec_to_mat(torch.tensor([daa]), torch.tensor([dt])) @ T_src_tgt
+        Tb = geo.camera_motion_from_ego(P, batch["E"]).reshape(N, 4, 4)
+        bad, _ = L.reprojection_loss(tgt, src, depth0, K0, K1, Tb, **args)
+        assert bad > 2.0 * exact, (float(bad), float(exact))
+
+
+# ---------------------------------------------------------------------------------- curvature
+def test_curvature_operator_closed_form():
+    # x(y,u) = (y+u)^2: along the diagonal s = y+u steps by 2t, so C_t = 2 (2t)^2 = 8 t^2 everywhere
+    yy, uu = torch.meshgrid(torch.arange(12.0), torch.arange(15.0), indexing="ij")
+    x = ((yy + uu) ** 2)[None, None]
+    for t in (1, 2, 3):
+        c = L.curvature(x, t)
+        assert c.shape == (1, 1, 12 - 2 * t, 15 - 2 * t)
+        assert torch.allclose(c, torch.full_like(c, 8.0 * t * t))
+
+
+def _smooth_prior(H=40, W=56, seed=0):
+    rng = np.random.default_rng(seed)
+    p = cv2.resize(rng.random((6, 8)).astype(np.float32), (W, H), interpolation=cv2.INTER_CUBIC)
+    p = (p - p.min()) / (p.max() - p.min())
+    return torch.from_numpy(p)[None, None].repeat(2, 1, 1, 1) * torch.tensor([1.0, 0.8]).reshape(2, 1, 1, 1)
+
+
+def test_curvature_loss_zero_for_affine_prior_and_positive_otherwise():
+    prior = _smooth_prior()
+    mask = torch.ones_like(prior)
+    mask[:, :, :8] = 0  # "sky"
+    inv_depth = 0.37 * prior + 0.05                    # a positive-scale affine map of the prior
+    depth = 1.0 / inv_depth
+    preds = [depth, torch.nn.functional.interpolate(depth, scale_factor=0.5, mode="area")]
+    zero = L.curvature_loss(preds[:1], prior, mask)
+    assert zero < 1e-4
+    # invariance to an affine change of the prior itself
+    assert L.curvature_loss(preds[:1], 5.0 * prior + 2.0, mask) < 1e-4
+    # garbage under the mask does not matter
+    junk = depth.clone()
+    junk[:, :, :6] = torch.rand_like(junk[:, :, :6]) * 50 + 1
+    assert L.curvature_loss([junk], prior, mask) < 1e-4
+    # but a different shape (a bump) does, and so does garbage outside the mask
+    bumped = prior + 0.3 * torch.exp(-((torch.arange(56.0) - 30) ** 2) / 20.0)
+    assert L.curvature_loss([1.0 / (0.37 * bumped + 0.05)], prior, mask) > 1e-2
+    assert L.curvature_loss([junk], prior, torch.ones_like(mask)) > 1e-2
+
+
+def test_normalize_median_mad_closed_form():
+    x = torch.tensor([1.0, 2.0, 3.0, 10.0, 100.0]).reshape(1, 1, 1, 5)
+    m = torch.tensor([1.0, 1.0, 1.0, 1.0, 0.0]).reshape(1, 1, 1, 5)
+    # masked values 1,2,3,10: torch's (lower) median = 2, MAD = (1+0+1+8)/4 = 2.5
+    out = L.normalize_median_mad(x, m, eps=0.0)
+    assert torch.allclose(out, torch.tensor([-0.4, 0.0, 0.4, 3.2, 0.0]).reshape(1, 1, 1, 5))
+
+
+# ------------------------------------------------------------------------------- sparse depth
+def test_sparse_depth_loss_hand_computed():
+    gt = torch.zeros(2, 1, 4, 4)
+    gt[0, 0, 0, 0] = 10.0
+    gt[0, 0, 1, 1] = 20.0
+    gt[1, 0, 2, 2] = 100.0   # beyond D_max of image 1 (80): ignored
+    gt[1, 0, 3, 3] = 40.0
+    pred = torch.full((2, 1, 4, 4), 30.0)
+    rng = torch.tensor([[0.1, 50.0], [0.1, 80.0]])
+    # valid: |10-30|/50, |20-30|/50, |40-30|/80 -> mean of (0.4, 0.2, 0.125)
+    expected = (0.4 + 0.2 + 0.125) / 3
+    assert L.sparse_depth_loss([pred], gt, rng).item() == pytest.approx(expected, rel=1e-6)
+    # two scales: the half-res constant prediction upsamples to the same constant -> doubled
+    assert L.sparse_depth_loss([pred, pred[..., ::2, ::2]], gt, rng).item() == pytest.approx(2 * expected, rel=1e-6)
+
+
+# ---------------------------------------------------------------------------------- balancing
+def test_balance_gradients_scale_with_depth_loss_and_sg_blocks():
+    def run(scale_d):
+        th_d = torch.tensor(2.0, requires_grad=True)
+        th_c = torch.tensor(0.5, requires_grad=True)
+        th_r = torch.tensor(-1.5, requires_grad=True)
+        losses = {"depth": scale_d * th_d**2, "curvature": 3.0 * th_c**2, "reprojection": th_r**4}
+        total, used = L.balance_losses(losses, {"depth": 0.5, "curvature": 0.5, "reprojection": 3.0})
+        total.backward()
+        return th_d.grad, th_c.grad, th_r.grad, used, total
+    gd1, gc1, gr1, used1, tot1 = run(1.0)
+    gd2, gc2, gr2, used2, tot2 = run(2.0)
+    Ld, Lc, Lr = 4.0, 0.75, 1.5**4
+    # closed forms: d/dth_c [0.5 * sg(Ld)/sg(Lc) * Lc] = 0.5 * Ld/Lc * 6 th_c
+    assert gc1.item() == pytest.approx(0.5 * Ld / Lc * 6 * 0.5, rel=1e-6)
+    assert gr1.item() == pytest.approx(3.0 * Ld / Lr * 4 * (-1.5) ** 3, rel=1e-6)
+    # doubling L_d doubles every balanced term's gradient
+    assert gc2.item() == pytest.approx(2 * gc1.item(), rel=1e-6)
+    assert gr2.item() == pytest.approx(2 * gr1.item(), rel=1e-6)
+    # the depth parameter gets only lambda_1 dL_d: nothing through the sg(|L_d|) factors
+    assert gd1.item() == pytest.approx(0.5 * 2 * 2.0, rel=1e-6)
+    assert gd2.item() == pytest.approx(0.5 * 2 * 2 * 2.0, rel=1e-6)
+    # value: 0.5 Ld + 0.5 Ld + 3 Ld
+    assert tot1.item() == pytest.approx(4.0 * Ld, rel=1e-6)
+    assert used1["curvature"].item() == pytest.approx(0.5 * Ld / Lc, rel=1e-6)
+
+
+def test_balance_anchor_is_one_without_depth():
+    th = torch.tensor(3.0, requires_grad=True)
+    total, used = L.balance_losses({"curvature": th**2}, {"curvature": 0.5})
+    total.backward()
+    assert total.item() == pytest.approx(0.5)
+    assert th.grad.item() == pytest.approx(0.5 / 9.0 * 6.0)
+
+
+# ------------------------------------------------------------------------------ SemiSMDLoss
+class _FrozenEncoder(torch.nn.Module):
+    """Stand-in for the frozen SAM encoder: a fixed conv + pooling to a 8x8 grid."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = torch.nn.Conv2d(3, 8, 3, padding=1)
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    def forward(self, x):
+        return torch.nn.functional.adaptive_avg_pool2d(torch.tanh(self.conv(x)), 8)
+
+
+def test_semismd_loss_full_terms_gradients_and_semantic_frozen():
+    torch.manual_seed(0)
+    batch, dense, _, T_cam = _synthetic_batch(B=1)
+    out = _outputs(dense * 1.1, T_cam)           # a slightly wrong depth so every loss is non-trivial
+    for d in out["depth"]:
+        d.requires_grad_(True)
+    aa = torch.zeros(1, 6, 3, requires_grad=True)
+    out["T_cam"] = geo.pose_vec_to_mat(aa, torch.zeros(1, 6, 3)) @ T_cam
+    enc = _FrozenEncoder()
+    loss_fn = L.SemiSMDLoss(L.LossConfig())
+    total, terms = loss_fn(out, batch, sam_encoder=enc)
+    for k in L.LOSS_NAMES:
+        assert k in terms and f"weight/{k}" in terms and float(terms[k]) > 0
+    assert terms["skipped"] == [] and terms["disabled"] == []
+    # balanced total = (0.5 + 0.5 + 3 + 3) |L_d|
+    assert total.item() == pytest.approx(7.0 * terms["depth"].item(), rel=1e-5)
+    total.backward()
+    assert all(d.grad is not None and d.grad.abs().sum() > 0 for d in out["depth"])
+    assert aa.grad.abs().sum() > 0
+    assert enc.conv.weight.grad is None
+    # semantic loss alone also reaches the pose through the warp
+    aa.grad = None
+    out2 = dict(out, T_cam=geo.pose_vec_to_mat(aa, torch.zeros(1, 6, 3)) @ T_cam)
+    only_sem = L.SemiSMDLoss(L.LossConfig(use_depth=False, use_curvature=False, use_reprojection=False))
+    t2, terms2 = only_sem(out2, batch, sam_encoder=enc)
+    t2.backward()
+    assert aa.grad.abs().sum() > 0
+    assert terms2["disabled"] == ["depth", "curvature", "reprojection"]
+    assert t2.item() == pytest.approx(3.0)   # anchor 1 when L_d is off: lambda_4 * 1
+    # a trainable encoder is refused
+    enc.conv.weight.requires_grad_(True)
+    with pytest.raises(ValueError, match="frozen"):
+        only_sem(out2, batch, sam_encoder=enc)
+    with pytest.raises(ValueError, match="sam_encoder"):
+        only_sem(out2, batch)
+
+
+def test_semismd_loss_skips_absent_inputs_and_partial_batches():
+    batch, dense, _, T_cam = _synthetic_batch(B=2)
+    out = _outputs(dense * 0.9, T_cam)
+    cfg = L.LossConfig(use_semantic=False, use_reprojection=False)
+    # sample 1 without LiDAR or prior, but with junk in the tensors: must be ignored
+    b = dict(batch)
+    b["has_depth"] = torch.tensor([True, False])
+    b["has_prior"] = torch.tensor([True, False])
+    b["depth"] = batch["depth"].clone()
+    b["depth"][1] = 5.0
+    b["prior"] = batch["prior"].clone()
+    b["prior"][1] = torch.rand_like(b["prior"][1])
+    _, terms = L.SemiSMDLoss(cfg)(out, b)
+    single = {k: (v[:1] if torch.is_tensor(v) else v) for k, v in batch.items()}
+    out1 = {"depth": [d[:1] for d in out["depth"]], "T_cam": T_cam[:1]}
+    _, terms1 = L.SemiSMDLoss(cfg)(out1, single)
+    assert terms["depth"].item() == pytest.approx(terms1["depth"].item(), rel=1e-6)
+    assert terms["curvature"].item() == pytest.approx(terms1["curvature"].item(), rel=1e-6)
+    # all absent: reported as skipped, not zero; the total still backpropagates
+    b["has_depth"] = torch.tensor([False, False])
+    b["has_prior"] = torch.tensor([False, False])
+    for d in out["depth"]:
+        d.requires_grad_(True)
+    total, terms = L.SemiSMDLoss(cfg)(out, b)
+    assert terms["skipped"] == ["depth", "curvature"]
+    assert "depth" not in terms and "curvature" not in terms
+    total.backward()
+    # switches: reprojection alone, with no depth -> anchor 1 and depth reported skipped
+    cfg2 = L.LossConfig(use_semantic=False, use_curvature=False)
+    total, terms = L.SemiSMDLoss(cfg2)(out, b)
+    assert set(terms["skipped"]) == {"depth"} and terms["disabled"] == ["curvature", "semantic"]
+    assert total.item() == pytest.approx(3.0, rel=1e-6) and terms["anchor"].item() == 1.0
+    # a batch without the has_* flags is a broken batch, not an absent input
+    del b["has_depth"]
+    with pytest.raises(KeyError, match="has_depth"):
+        L.SemiSMDLoss(cfg2)(out, b)
+
+
+def test_semismd_loss_bf16_outputs_under_autocast_give_fp32():
+    batch, dense, _, T_cam = _synthetic_batch(B=1)
+    out = _outputs(dense.bfloat16(), T_cam.bfloat16())
+    assert out["depth"][1].dtype == torch.bfloat16
+    # reference: the same bf16 values, upcast before the loss, no autocast
+    ref_out = {"depth": [d.float() for d in out["depth"]], "T_cam": out["T_cam"].float()}
+    _, ref_terms = L.SemiSMDLoss(L.LossConfig(use_semantic=False))(ref_out, batch)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        total, terms = L.SemiSMDLoss(L.LossConfig(use_semantic=False))(out, batch)
+    assert total.dtype == torch.float32 and torch.isfinite(total)
+    # if any loss arithmetic ran in bf16 under autocast (e.g. the warp's matmuls) these would drift
+    for k in ("depth", "curvature", "reprojection"):
+        assert terms[k].dtype == torch.float32
+        assert terms[k].item() == pytest.approx(ref_terms[k].item(), rel=1e-5), k
+
+
+def test_loss_config_validation():
+    with pytest.raises(ValueError, match="l1_weight"):
+        L.LossConfig(l1_weight=1.5)
+    with pytest.raises(ValueError, match="weight_semantic"):
+        L.LossConfig(weight_semantic=-1)
+    with pytest.raises(ValueError, match="switched off"):
+        L.LossConfig(use_depth=False, use_curvature=False, use_reprojection=False, use_semantic=False)
+    with pytest.raises(ValueError, match="num_scales"):
+        L.LossConfig(num_scales=0)
+    with pytest.raises(ValueError, match="use_depth"):
+        L.LossConfig(use_depth="yes")
