@@ -1,0 +1,30 @@
+"""Shared fixtures.
+
+``synthetic_shards``: a tiny shard set of the synthetic world, built once per test session
+(2 scenes x 3 frames at 64x96, 2 samples per shard -> 3 shards, 6 samples; seed 0, split train).
+``synthetic_world_small``: the SyntheticWorld it was built from (render() gives the exact ground truth).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from pipeline.sources.synthetic import SyntheticWorld
+from pipeline.writer import write_shards
+
+SMALL_WORLD = dict(scenes=2, frames_per_scene=3, height=64, width=96, seed=0, split="train")
+SMALL_SAMPLES_PER_SHARD = 2
+
+
+@pytest.fixture(scope="session")
+def synthetic_world_small() -> SyntheticWorld:
+    return SyntheticWorld(**SMALL_WORLD)
+
+
+@pytest.fixture(scope="session")
+def synthetic_shards(tmp_path_factory, synthetic_world_small) -> Path:
+    """Directory of the tiny synthetic shard set (manifest.json + shard-00000{0,1,2}.tar). Treat as read-only."""
+    out = tmp_path_factory.mktemp("synthetic_shards")
+    write_shards(synthetic_world_small, out, samples_per_shard=SMALL_SAMPLES_PER_SHARD, workers=1, progress=False)
+    return out

@@ -1,0 +1,269 @@
+"""pipeline.writer and jobs/build_shards.py: manifest, determinism, resume, verify, round trip."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import webdataset as wds
+
+from pipeline import schema
+from pipeline.sources.synthetic import SyntheticWorld
+from pipeline.writer import (ManifestError, ShardSetMismatchError, iter_shard_samples, read_manifest, verify,
+                             write_shards)
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "jobs"))
+import build_shards  # noqa: E402
+
+TINY = dict(scenes=1, frames_per_scene=5, height=32, width=48, seed=0)
+
+
+class CountingWorld(SyntheticWorld):
+    """Counts build() calls (in-process writes only)."""
+
+    builds = 0
+
+    def build(self, spec):
+        type(self).builds += 1
+        return super().build(spec)
+
+
+def _sha(p: Path) -> str:
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def _shas(d: Path) -> dict:
+    return {p.name: _sha(p) for p in sorted(d.glob("shard-*.tar"))}
+
+
+# ----------------------------------------------------------------------------- manifest and round trip
+
+
+def test_manifest_describes_the_shards(synthetic_shards, synthetic_world_small):
+    m = read_manifest(synthetic_shards)
+    assert m["complete"] and m["total_samples"] == 6 and m["samples_expected"] == 6
+    assert [s["name"] for s in m["shards"]] == ["shard-000000.tar", "shard-000001.tar", "shard-000002.tar"]
+    assert [s["samples"] for s in m["shards"]] == [2, 2, 2]
+    assert m["source"] == {"name": "synthetic", "version": synthetic_world_small.version}
+    assert m["build_args"] == synthetic_world_small.config
+    for s in m["shards"]:
+        assert s["sha256"] == _sha(synthetic_shards / s["name"])
+        assert s["bytes"] == (synthetic_shards / s["name"]).stat().st_size
+    expected_keys = [synthetic_world_small.build(sp).key for sp in synthetic_world_small.specs()]
+    assert [k for s in m["shards"] for k in s["keys"]] == expected_keys
+    assert not list(synthetic_shards.glob("*.tmp-*"))
+
+
+def test_round_trip_write_read(synthetic_shards, synthetic_world_small):
+    specs = synthetic_world_small.specs()
+    read = [raw for p in sorted(synthetic_shards.glob("shard-*.tar")) for raw in iter_shard_samples(p)]
+    assert len(read) == len(specs)
+    for raw, spec in zip(read, specs):
+        want = synthetic_world_small.build(spec)
+        got = schema.decode_sample(raw)
+        assert got.key == want.key
+        np.testing.assert_array_equal(got.K, want.K)
+        np.testing.assert_array_equal(got.E, want.E)
+        np.testing.assert_array_equal(got.T_world_ego, want.T_world_ego)
+        assert np.abs(got.depth - want.depth).max() <= 0.5 / 256 + 1e-6  # all synthetic LiDAR depth < 100 m
+        np.testing.assert_array_equal(got.depth > 0, want.depth > 0)
+        np.testing.assert_array_equal(got.sky, want.sky)
+        assert np.abs(got.prior - want.prior).max() <= 0.5 / 65535 + 1e-7
+        assert np.abs(got.images.astype(int) - want.images.astype(int)).mean() < 3.0  # JPEG
+        assert got.occ is None
+
+
+def test_shards_read_with_webdataset(synthetic_shards):
+    """WebDataset itself groups our members into the same samples (no decoding, nothing unpickled)."""
+    urls = [str(p) for p in sorted(synthetic_shards.glob("shard-*.tar"))]
+    ds = wds.WebDataset(urls, shardshuffle=False, empty_check=False)
+    ours = [raw for u in urls for raw in iter_shard_samples(u)]
+    theirs = list(ds)
+    assert [s["__key__"] for s in theirs] == [s["__key__"] for s in ours]
+    for a, b in zip(theirs, ours):
+        assert {k for k in a if not k.startswith("__")} == {k for k in b if k != "__key__"}
+        assert a["json"] == b["json"] and a["f1.3.jpg"] == b["f1.3.jpg"]
+
+
+def test_tar_members_are_normalised(synthetic_shards):
+    with tarfile.open(synthetic_shards / "shard-000000.tar") as tf:
+        infos = tf.getmembers()
+    assert all(ti.mtime == 0 and ti.uid == 0 and ti.gid == 0 and ti.uname == "" and ti.gname == "" for ti in infos)
+    names = [ti.name for ti in infos]
+    key = names[0].split(".")[0]
+    first = [n for n in names if n.startswith(key + ".")]
+    assert first == sorted(first) and len(first) == 1 + 12 * 4  # json, jpg, depth, prior, sky
+
+
+# ----------------------------------------------------------------------------- determinism
+
+
+def test_same_seed_byte_identical_any_worker_count(tmp_path):
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    write_shards(SyntheticWorld(**TINY), a, samples_per_shard=2, workers=1, progress=False)
+    write_shards(SyntheticWorld(**TINY), b, samples_per_shard=2, workers=2, progress=False)  # spawned processes
+    assert len(_shas(a)) == 3 and _shas(a) == _shas(b)
+    write_shards(SyntheticWorld(**{**TINY, "seed": 1}), c, samples_per_shard=2, workers=1, progress=False)
+    assert set(_shas(a).values()).isdisjoint(_shas(c).values())
+
+
+# ----------------------------------------------------------------------------- resume
+
+
+def test_resume_rebuilds_only_partial_and_missing_shards(tmp_path):
+    out = tmp_path / "set"
+    CountingWorld.builds = 0
+    m1 = write_shards(CountingWorld(**TINY), out, samples_per_shard=2, progress=False)
+    assert CountingWorld.builds == 5
+    before = _shas(out)
+    mtimes = {n: (out / n).stat().st_mtime_ns for n in before}
+
+    # An interrupted run: shard 1 finished but never made it into the manifest, shard 2 is truncated
+    # on disk, and a half-written temporary file lies around.
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["shards"] = [s for s in manifest["shards"] if s["name"] != "shard-000001.tar"]
+    manifest["total_samples"] = sum(s["samples"] for s in manifest["shards"])
+    manifest["complete"] = False
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    data = (out / "shard-000002.tar").read_bytes()
+    (out / "shard-000002.tar").write_bytes(data[: len(data) // 2])
+    (out / "shard-000003.tar.tmp-12345").write_bytes(b"partial")
+    assert not verify(out).ok
+
+    CountingWorld.builds = 0
+    m2 = write_shards(CountingWorld(**TINY), out, samples_per_shard=2, progress=False)
+    assert CountingWorld.builds == 2 + 1  # shard 1 (2 samples) and shard 2 (the last, 1 sample)
+    assert (out / "shard-000000.tar").stat().st_mtime_ns == mtimes["shard-000000.tar"]  # skipped
+    assert _shas(out) == before
+    assert not list(out.glob("*.tmp-*"))
+    assert m2["complete"] and m2["shards"] == m1["shards"]
+    assert verify(out).ok
+
+    CountingWorld.builds = 0
+    write_shards(CountingWorld(**TINY), out, samples_per_shard=2, progress=False)
+    assert CountingWorld.builds == 0  # everything complete: nothing rebuilt
+
+
+def test_different_build_arguments_are_refused(tmp_path):
+    out = tmp_path / "set"
+    write_shards(SyntheticWorld(**TINY), out, samples_per_shard=2, progress=False)
+    with pytest.raises(ShardSetMismatchError, match=r"build_args\.seed: existing 0 vs requested 3"):
+        write_shards(SyntheticWorld(**{**TINY, "seed": 3}), out, samples_per_shard=2, progress=False)
+    with pytest.raises(ShardSetMismatchError, match="samples_per_shard"):
+        write_shards(SyntheticWorld(**TINY), out, samples_per_shard=3, progress=False)
+    assert verify(out).ok  # the refused runs did not touch the set
+
+
+# ----------------------------------------------------------------------------- verify
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _member_offset(tar: Path, member_suffix: str) -> tuple[int, str]:
+    with tarfile.open(tar) as tf:
+        for ti in tf.getmembers():
+            if ti.name.endswith(member_suffix):
+                return ti.offset_data, ti.name
+    raise AssertionError(member_suffix)
+
+
+def test_verify_passes_a_good_set(synthetic_shards):
+    rep = verify(synthetic_shards)
+    assert rep.ok, rep.summary()
+    assert rep.shards == 3 and rep.samples == 6 and rep.members == 6 * 49
+
+
+def test_verify_catches_a_flipped_byte(synthetic_shards, tmp_path):
+    d = _copy(synthetic_shards, tmp_path / "flip")
+    tar = d / "shard-000001.tar"
+    off, name = _member_offset(tar, ".json")
+    data = bytearray(tar.read_bytes())
+    data[off + 1] ^= 0x20  # inside the JSON text: '"' -> '\x02'
+    tar.write_bytes(bytes(data))
+    rep = verify(d)
+    assert not rep.ok
+    text = "\n".join(rep.problems)
+    assert "shard-000001.tar: sha256" in text
+    key = name.split(".")[0]
+    assert any(p.startswith("shard-000001.tar") and key in p and "'json'" in p for p in rep.problems), text
+    assert all("shard-000000" not in p and "shard-000002" not in p for p in rep.problems)
+
+
+def test_verify_names_missing_truncated_and_unlisted_shards(synthetic_shards, tmp_path):
+    d = _copy(synthetic_shards, tmp_path / "damaged")
+    (d / "shard-000000.tar").unlink()
+    data = (d / "shard-000002.tar").read_bytes()
+    (d / "shard-000002.tar").write_bytes(data[: len(data) // 3])
+    shutil.copy(d / "shard-000001.tar", d / "shard-000007.tar")
+    problems = "\n".join(verify(d).problems)
+    assert "shard-000000.tar: listed in manifest.json but missing" in problems
+    assert "shard-000002.tar: unreadable tar" in problems or "shard-000002.tar: holds" in problems
+    assert "shard-000007.tar: on disk but not listed" in problems
+
+
+def test_verify_names_a_missing_member(synthetic_shards, tmp_path):
+    d = tmp_path / "missing_member"
+    d.mkdir()
+    samples = list(iter_shard_samples(synthetic_shards / "shard-000000.tar"))
+    del samples[1]["f1.2.sky.png"]
+    with open(d / "shard-000000.tar", "wb") as f:
+        tw = wds.TarWriter(f, encoder=False)
+        for s in samples:
+            tw.write(s)
+        tw.close()
+    m = read_manifest(synthetic_shards)
+    entry = dict(m["shards"][0], sha256=_sha(d / "shard-000000.tar"), bytes=(d / "shard-000000.tar").stat().st_size)
+    m.update(shards=[entry], total_samples=2, shards_expected=1, samples_expected=2)
+    (d / "manifest.json").write_text(json.dumps(m))
+    rep = verify(d)
+    assert len(rep.problems) == 1, rep.problems
+    assert samples[1]["__key__"] in rep.problems[0] and "'f1.2.sky.png'" in rep.problems[0]
+
+
+def test_read_manifest_errors_name_file_and_field(tmp_path):
+    with pytest.raises(ManifestError, match="manifest.json: missing"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text("{")
+    with pytest.raises(ManifestError, match="not valid JSON"):
+        read_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps({"manifest_version": 1}))
+    with pytest.raises(ManifestError, match="'schema_version' missing"):
+        read_manifest(tmp_path)
+
+
+# ----------------------------------------------------------------------------- the job
+
+
+def test_build_shards_job(tmp_path, capsys):
+    args = ["--scenes", "1", "--frames-per-scene", "3", "--height", "32", "--width", "48", "--samples-per-shard",
+            "2", "--no-progress"]
+    train, val = tmp_path / "train", tmp_path / "val"
+    assert build_shards.main(["synthetic", "--out", str(train), *args]) == 0
+    assert build_shards.main(["synthetic", "--out", str(val), "--split", "val", *args]) == 0
+    assert build_shards.main(["verify", str(train)]) == 0
+    assert "2 shards, 3 samples" in capsys.readouterr().out
+    keys = lambda d: {k for s in read_manifest(d)["shards"] for k in s["keys"]}  # noqa: E731
+    assert keys(train).isdisjoint(keys(val))
+    assert build_shards.main(["synthetic", "--out", str(train), *args, "--seed", "9"]) == 2
+    assert "different arguments" in capsys.readouterr().err
+    # As a script from the repository root, exit status non-zero on a problem, naming it.
+    tar = train / "shard-000001.tar"
+    data = bytearray(tar.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    tar.write_bytes(bytes(data))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run([sys.executable, "jobs/build_shards.py", "verify", str(train)], cwd=REPO,
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert "shard-000001.tar: sha256" in res.stdout
