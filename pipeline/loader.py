@@ -1,0 +1,659 @@
+"""Streaming loader: WebDataset frame-pair shards -> batches of tensors.
+
+The pipeline, as named stages (each a small function or class, testable alone):
+
+main process, per epoch (``EpochPlan``, pure and deterministic):
+  1. ``read_shard_list``   manifest.json (or explicit (path, samples) pairs) -> [ShardInfo]
+  2. ``shuffle_shards``    permutation seeded by (seed, epoch), identical on every rank
+  3. ``split_by_rank``     shards[rank::world_size]
+  4. ``split_by_worker``   rank_shards[worker::num_workers]
+  5. ``batch_quotas``      how many batches each worker of each rank yields (train mode)
+
+worker process (``FramePairStream``, a torch IterableDataset):
+  6. ``TarToSamples``      ``wds.tarfile_samples`` shard by shard; read errors (truncated
+                           or corrupt tar) are logged and counted, never fatal; a shard that
+                           yields fewer samples than its manifest entry is counted too
+  7. ``shuffle_samples``   seeded sample shuffle buffer (raw bytes, before decoding)
+  8. ``DecodeSamples``     ``pipeline.schema.decode_sample`` per sample: explicit per-member
+                           decoding, nothing is ever unpickled (WebDataset's default decoders
+                           are not used); a sample that fails decoding or validation is
+                           logged and counted, never fatal
+  9. ``collate``           FramePairs -> the batch dict of docs/ARCHITECTURE.md, built
+                           directly in shared memory so the main process receives tensors
+ 10. ``ColorJitter``       optional photometric augmentation (pipeline/augment.py), images only
+
+Batching happens in the workers (9-10); the main process only forwards
+batches and adds up their ``stats``.  ``LoaderConfig.compact`` ships images
+as uint8 channels-last and masks as bool (a quarter of the bytes); the
+consumer calls ``to_float_batch`` on the device (jobs/benchmark_data.py
+measures both).
+
+Equal batches on every rank (train mode)
+----------------------------------------
+Uneven shards make DDP hang at the end of an epoch.  Every rank computes the
+whole epoch's assignment (steps 2-4 are pure functions of seed, epoch, world
+size and worker count), so it knows each worker's sample count ``S[r][w]``
+from the manifest.  A worker can yield ``floor(S[r][w] / B)`` full batches;
+the epoch length is ``n = min over ranks r of sum_w floor(S[r][w] / B)``, and
+each rank hands its workers quotas that add up to exactly ``n``
+(``batch_quotas``).  A worker stops at its quota; if skipped (corrupt) samples
+leave it short, it reads its shards again (another shuffle) until the quota is
+filled, counting the re-used samples in ``stats["repeated_samples"]``, so the
+batch count per rank never depends on data errors.  When every worker's count
+is the same multiple of B, every sample is seen exactly once per epoch.
+
+Evaluation mode
+---------------
+No shuffle, no augmentation, no quota, partial final batches kept: shards are
+split over ranks and workers in manifest order and every sample is read
+exactly once across ranks.  Ranks may get DIFFERENT batch counts; the
+evaluation loop must accumulate sums and counts locally and all-reduce once at
+the end (no per-batch collectives).  Fewer shards than ranks x workers is
+allowed here: the surplus workers simply get nothing.
+
+Error counters
+--------------
+Each batch carries ``batch["stats"]``: a dict of counts of what happened in its
+worker since that worker's previous batch (``STAT_KEYS``).  ``StreamingLoader``
+adds them up in ``loader.stats`` (this epoch) and ``loader.stats_total`` (since
+construction), so the trainer can log "samples skipped".
+"""
+from __future__ import annotations
+
+import itertools
+import logging
+import math
+import random
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import webdataset as wds
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from pipeline.augment import ColorJitter
+from pipeline.schema import G, N, FramePair, ShardSchemaError, decode_sample
+from pipeline.writer import read_manifest
+
+log = logging.getLogger(__name__)
+
+STAT_KEYS = (
+    "samples",           # samples decoded and delivered in batches
+    "read_errors",       # exceptions while opening/reading a tar (truncated, corrupt, missing file)
+    "short_shards",      # shards that yielded fewer samples than their manifest entry
+    "missing_samples",   # samples a short shard did not yield (manifest count - samples found)
+    "bad_samples",       # samples that failed decoding or validation (skipped)
+    "repeated_samples",  # samples re-read to fill a worker's quota after skips (train mode)
+)
+STATS_ONLY = "__stats_only__"  # marks a worker's final message that carries counters but no batch
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@dataclass
+class LoaderConfig:
+    """How to stream one shard set.
+
+    shards          shard directory with manifest.json, or a list of (tar path, sample count)
+    batch_size      samples per batch per rank (B)
+    num_workers     DataLoader worker processes per rank (0 = decode in the calling process)
+    seed            seeds shard order, sample shuffle and augmentation, together with the epoch
+    shuffle_buffer  samples held by each worker's shuffle buffer (train mode; 0 or 1 = no shuffle);
+                    it holds encoded samples, about 6 MB each at 800x448 with all members
+    augment         photometric augmentation (train mode only)
+    train           True: shuffled, equal batches per rank, partial batches dropped;
+                    False: evaluation (ordered, each sample once across ranks, partial kept)
+    jitter          colour-jitter ranges used when augment is on
+    prefetch_factor batches each worker prepares ahead (ignored with num_workers=0)
+    pin_memory      pin batches in page-locked memory (for fast host-to-GPU copies)
+    compact         batches carry images as uint8 [0,255] channels-last [B,G,N,H,W,3] (as
+                    decoded) and sky/occ as bool: a quarter of the bytes between processes
+                    and to the GPU, no layout pass on the CPU; call ``to_float_batch`` on the
+                    device to get the documented float32 batch
+    """
+
+    shards: str | Sequence[tuple[str, int]]
+    batch_size: int = 1
+    num_workers: int = 2
+    seed: int = 0
+    shuffle_buffer: int = 16
+    augment: bool = False
+    train: bool = True
+    jitter: ColorJitter = field(default_factory=ColorJitter)
+    prefetch_factor: int = 2
+    pin_memory: bool = False
+    compact: bool = False
+
+    def __post_init__(self):
+        if int(self.batch_size) < 1:
+            raise ValueError(f"LoaderConfig.batch_size must be >= 1, got {self.batch_size}")
+        if int(self.num_workers) < 0:
+            raise ValueError(f"LoaderConfig.num_workers must be >= 0, got {self.num_workers}")
+        if int(self.shuffle_buffer) < 0:
+            raise ValueError(f"LoaderConfig.shuffle_buffer must be >= 0, got {self.shuffle_buffer}")
+        if int(self.prefetch_factor) < 1:
+            raise ValueError(f"LoaderConfig.prefetch_factor must be >= 1, got {self.prefetch_factor}")
+        if isinstance(self.jitter, dict):
+            self.jitter = ColorJitter(**self.jitter)
+
+
+# ----------------------------------------------------------------------------- stages 1-5: the epoch plan
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    """One tar shard: its path and the number of samples the manifest promises."""
+
+    path: str
+    samples: int
+
+
+def read_shard_list(shards: str | Path | Sequence[tuple[str, int]]) -> list[ShardInfo]:
+    """Stage 1: the shard list, in manifest order.
+
+    ``shards`` is a shard-set directory (its ``manifest.json`` is read and
+    checked by ``pipeline.writer.read_manifest``; an incomplete build is
+    refused), or a list of (tar path, sample count).
+    """
+    if isinstance(shards, (str, Path)):
+        manifest = read_manifest(shards)  # raises ManifestError naming the file and field
+        if not manifest["complete"]:
+            raise ValueError(f"{Path(shards) / 'manifest.json'}: incomplete build ({len(manifest['shards'])} of "
+                             f"{manifest['shards_expected']} shards); finish it with jobs/build_shards.py "
+                             "before training on it")
+        if not manifest["shards"]:
+            raise ValueError(f"{Path(shards) / 'manifest.json'}: the shard set lists no shards")
+        out = [ShardInfo(str(Path(shards) / e["name"]), int(e["samples"])) for e in manifest["shards"]]
+    else:
+        out = []
+        for i, item in enumerate(shards):
+            try:
+                path, count = item
+            except (TypeError, ValueError):
+                raise ValueError(f"shards[{i}]: expected (tar path, sample count), got {item!r}") from None
+            if int(count) < 0:
+                raise ValueError(f"{path}: negative sample count {count} in the shard list")
+            out.append(ShardInfo(str(path), int(count)))
+        if not out:
+            raise ValueError("shard list is empty")
+    return out
+
+
+def shuffle_shards(shards: Sequence[ShardInfo], seed: int, epoch: int) -> list[ShardInfo]:
+    """Stage 2: a permutation that depends only on (seed, epoch), so every rank computes the same one."""
+    order = np.random.default_rng([int(seed), int(epoch)]).permutation(len(shards))
+    return [shards[i] for i in order]
+
+
+def split_by_rank(shards: Sequence[ShardInfo], rank: int, world_size: int) -> list[ShardInfo]:
+    """Stage 3: this rank's shards (round robin over the epoch's order)."""
+    if not 0 <= rank < world_size:
+        raise ValueError(f"rank {rank} is not in [0, world_size={world_size})")
+    return list(shards[rank::world_size])
+
+
+def split_by_worker(shards: Sequence[ShardInfo], worker: int, num_workers: int) -> list[ShardInfo]:
+    """Stage 4: one worker's shards among this rank's."""
+    if not 0 <= worker < num_workers:
+        raise ValueError(f"worker {worker} is not in [0, num_workers={num_workers})")
+    return list(shards[worker::num_workers])
+
+
+def batch_quotas(full_batches: Sequence[Sequence[int]], rank: int) -> tuple[int, list[int]]:
+    """Stage 5: (batches per rank, this rank's per-worker quotas).
+
+    full_batches[r][w] = floor(samples of worker w of rank r / B).  The epoch
+    length is the minimum over ranks of their sum; this rank's surplus is taken
+    off its largest workers first (ties: lowest worker index), so quotas never
+    exceed what a worker's shards hold and always add up to the epoch length.
+    """
+    n = min(sum(r) for r in full_batches)
+    quotas = list(full_batches[rank])
+    surplus = sum(quotas) - n
+    while surplus > 0:
+        w = max(range(len(quotas)), key=lambda i: (quotas[i], -i))
+        quotas[w] -= 1
+        surplus -= 1
+    return n, quotas
+
+
+@dataclass(frozen=True)
+class EpochPlan:
+    """Which shards each worker of this rank reads in one epoch, and how many batches it yields.
+
+    worker_shards[w]  shard list of worker w of this rank, in reading order
+    quotas[w]         batches worker w yields (train); None in evaluation mode
+    n_batches         batches this rank yields in the epoch (== sum(quotas) in train mode;
+                      in evaluation mode sum over workers of ceil(samples / B))
+    n_samples         samples this rank yields in the epoch
+    """
+
+    epoch: int
+    rank: int
+    world_size: int
+    num_workers: int
+    worker_shards: tuple[tuple[ShardInfo, ...], ...]
+    quotas: tuple[int, ...] | None
+    n_batches: int
+    n_samples: int
+
+
+def plan_epoch(shards: Sequence[ShardInfo], *, seed: int, epoch: int, rank: int, world_size: int,
+               num_workers: int, batch_size: int, train: bool) -> EpochPlan:
+    """Stages 2-5 for one epoch (``num_workers`` >= 1: an in-process loader counts as one worker)."""
+    if world_size < 1 or num_workers < 1:
+        raise ValueError(f"world_size ({world_size}) and num_workers ({num_workers}) must be >= 1")
+    slots = world_size * num_workers
+    if train:
+        if len(shards) < slots:
+            raise ValueError(
+                f"{len(shards)} shards are too few for {world_size} rank(s) x {num_workers} worker(s) = {slots} "
+                "readers: every worker needs at least one shard. Write more, smaller shards "
+                "(--samples-per-shard) or use fewer workers.")
+        ordered = shuffle_shards(shards, seed, epoch)
+    else:
+        ordered = list(shards)  # evaluation: manifest order, no shuffle
+
+    def per_worker(r):
+        mine = split_by_rank(ordered, r, world_size)
+        return [split_by_worker(mine, w, num_workers) for w in range(num_workers)]
+
+    mine = per_worker(rank)
+    if train:
+        full = [[sum(s.samples for s in ws) // batch_size for ws in per_worker(r)] for r in range(world_size)]
+        n, quotas = batch_quotas(full, rank)
+        if n == 0:
+            r_min = min(range(world_size), key=lambda r: sum(full[r]))
+            counts = [sum(s.samples for s in ws) for ws in per_worker(r_min)]
+            raise ValueError(
+                f"batch size {batch_size} leaves rank {r_min} with no full batch in epoch {epoch}: its workers "
+                f"get {counts} samples. Use a smaller batch size, fewer workers or more samples.")
+        return EpochPlan(epoch, rank, world_size, num_workers, tuple(tuple(ws) for ws in mine), tuple(quotas), n,
+                         n * batch_size)
+    n_samples = sum(s.samples for ws in mine for s in ws)
+    n_batches = sum(math.ceil(sum(s.samples for s in ws) / batch_size) for ws in mine)
+    return EpochPlan(epoch, rank, world_size, num_workers, tuple(tuple(ws) for ws in mine), None, n_batches,
+                     n_samples)
+
+
+# ----------------------------------------------------------------------------- stages 6-8: worker side
+
+
+class StageStats:
+    """Counters of one worker's stream (``STAT_KEYS``); ``take()`` returns and clears them."""
+
+    def __init__(self):
+        self.counts = dict.fromkeys(STAT_KEYS, 0)
+
+    def add(self, name: str, k: int = 1) -> None:
+        self.counts[name] += k
+
+    def take(self) -> dict[str, int]:
+        out, self.counts = self.counts, dict.fromkeys(STAT_KEYS, 0)
+        return out
+
+    def pending(self) -> bool:
+        return any(self.counts.values())
+
+
+class TarToSamples:
+    """Stage 6: shard infos -> raw samples ``{"__key__", "__url__", member: bytes}``.
+
+    Reads each shard with ``wds.tarfile_samples`` and a handler that logs and
+    counts every exception (a truncated or corrupt tar, an unreadable member)
+    and carries on.  After each shard it compares the samples found with the
+    manifest count: tar streams that end cleanly at a member boundary look
+    complete to ``tarfile``, so this is what catches a shard cut short there.
+    """
+
+    def __init__(self, stats: StageStats):
+        self.stats = stats
+
+    def _handler(self, exn: BaseException) -> bool:
+        self.stats.add("read_errors")
+        log.warning("skipping unreadable tar data: %s: %s", type(exn).__name__, exn)
+        return True  # continue with the next member / shard
+
+    def __call__(self, shards: Iterator[ShardInfo]) -> Iterator[dict]:
+        for shard in shards:
+            found = 0
+            for raw in wds.tarfile_samples([{"url": shard.path}], handler=self._handler):
+                found += 1
+                yield raw
+            if found < shard.samples:
+                self.stats.add("short_shards")
+                self.stats.add("missing_samples", shard.samples - found)
+                log.warning("%s: %d samples found, the manifest says %d", shard.path, found, shard.samples)
+            elif found > shard.samples:
+                log.warning("%s: %d samples found, more than the manifest's %d (stale manifest?)",
+                            shard.path, found, shard.samples)
+
+
+def shuffle_samples(samples: Iterator[dict], bufsize: int, rng: random.Random) -> Iterator[dict]:
+    """Stage 7: WebDataset's shuffle buffer with our own seeded RNG (bufsize <= 1: pass through)."""
+    if bufsize <= 1:
+        return samples
+    return wds.shuffle(bufsize=bufsize, initial=bufsize, rng=rng)(samples)
+
+
+class DecodeSamples:
+    """Stage 8: raw samples -> validated ``FramePair`` via ``pipeline.schema.decode_sample``.
+
+    Only the members the contract names are read, each by its own explicit
+    decoder; any other member (``.pyd``, ``.pickle``, ...) is ignored, never
+    unpickled.  A sample that fails is logged (key, member, shard) and counted.
+    """
+
+    def __init__(self, stats: StageStats):
+        self.stats = stats
+
+    def __call__(self, raws: Iterator[dict]) -> Iterator[FramePair]:
+        for raw in raws:
+            try:
+                yield decode_sample(raw)
+            except ShardSchemaError as e:
+                self.stats.add("bad_samples")
+                log.warning("skipping sample from %s: %s", raw.get("__url__", "?"), e)
+            except Exception as e:  # a decoder bug or odd bytes must not kill the epoch either
+                self.stats.add("bad_samples")
+                log.warning("skipping sample %r from %s: %s: %s", raw.get("__key__", "?"), raw.get("__url__", "?"),
+                            type(e).__name__, e)
+
+
+# ----------------------------------------------------------------------------- stage 9: collate
+
+
+def _allocate(specs: dict[str, tuple[tuple[int, ...], torch.dtype]], shared: bool) -> dict[str, torch.Tensor]:
+    """Zero-filled tensors ``{name: (shape, dtype)}``; with ``shared``, all carved out of ONE shared-memory block.
+
+    In a worker, building the batch straight in shared memory saves the copy
+    DataLoader would otherwise make when it sends the batch to the main
+    process, and one block instead of one segment per tensor saves a
+    create/map/unmap per tensor (measured: ~2 ms each on this machine, a
+    dozen tensors per batch).  A new shared-memory segment is zero-filled by
+    the kernel (ftruncate), so absent members cost no writes.
+    """
+    if not shared:
+        return {k: torch.zeros(shape, dtype=dt) for k, (shape, dt) in specs.items()}
+    offsets, total = {}, 0
+    for k, (shape, dt) in specs.items():
+        total = -(-total // 64) * 64  # 64-byte aligned views
+        offsets[k] = total
+        total += math.prod(shape) * torch.empty(0, dtype=dt).element_size()
+    block = torch.UntypedStorage._new_shared(max(total, 1))
+    out = {}
+    for k, (shape, dt) in specs.items():
+        t = torch.empty(0, dtype=dt)
+        out[k] = t.set_(block, offsets[k] // t.element_size(), shape)
+    return out
+
+
+def collate(pairs: Sequence[FramePair], shared_memory: bool = False, compact: bool = False) -> dict:
+    """Stage 9: FramePairs -> the batch dict of docs/ARCHITECTURE.md.
+
+    images [B,G,N,3,H,W] float32 in [0,1]; K [B,G,N,3,3]; E [B,N,4,4];
+    T_world_ego [B,G,4,4]; depth (metres, 0 = none), prior, sky [B,G,N,1,H,W];
+    occ [B,N,1,H,W]; has_depth/has_prior/has_sky/has_occ [B] bool (False: the
+    tensor is zeros); depth_range [B,2] metres; key: list of B str.
+    All float tensors are float32 (poses too: cast from the shard's float64).
+
+    ``compact=True``: images stay uint8 in [0, 255] in the decoded channels-last
+    layout ``[B,G,N,H,W,3]`` and sky/occ stay bool: a quarter of the bytes to
+    move between processes and to the GPU, and no strided layout pass on the
+    CPU; ``to_float_batch`` turns such a batch into the documented one (on the device).
+    ``shared_memory=True`` (in workers) builds the tensors in shared memory;
+    they are then views of one block (keeping one alive keeps the block).
+    """
+    if not pairs:
+        raise ValueError("collate needs at least one FramePair")
+    b = len(pairs)
+    h, w = pairs[0].image_size
+    for p in pairs:
+        if p.image_size != (h, w):
+            raise ShardSchemaError(p.key, "images", f"size {p.image_size} differs from {(h, w)} of "
+                                   f"{pairs[0].key!r} in the same batch")
+    f32, mask = torch.float32, (torch.bool if compact else torch.float32)
+    kinds = {"depth": ((G, N, 1, h, w), f32), "prior": ((G, N, 1, h, w), f32), "sky": ((G, N, 1, h, w), mask),
+             "occ": ((N, 1, h, w), mask)}
+    image_spec = ((b, G, N, h, w, 3), torch.uint8) if compact else ((b, G, N, 3, h, w), f32)
+    specs = {"images": image_spec, "K": ((b, G, N, 3, 3), f32),
+             "E": ((b, N, 4, 4), f32), "T_world_ego": ((b, G, 4, 4), f32), "depth_range": ((b, 2), f32)}
+    for kind, (shape, dt) in kinds.items():
+        specs[kind] = ((b, *shape), dt)
+        specs[f"has_{kind}"] = ((b,), torch.bool)
+    out = _allocate(specs, shared_memory)
+    images = out["images"]
+    for i, p in enumerate(pairs):
+        if compact:
+            images[i].copy_(torch.from_numpy(p.images))
+        else:  # HWC -> CHW and uint8 -> float in one strided copy
+            images[i].copy_(torch.from_numpy(p.images).permute(0, 1, 4, 2, 3))
+        out["K"][i].copy_(torch.from_numpy(np.asarray(p.K)))
+        out["E"][i].copy_(torch.from_numpy(np.asarray(p.E)))
+        out["T_world_ego"][i].copy_(torch.from_numpy(np.asarray(p.T_world_ego)))
+        out["depth_range"][i] = torch.tensor([float(v) for v in p.depth_range])
+        for kind, (shape, _) in kinds.items():
+            arr = getattr(p, kind)
+            if arr is not None:  # absent: stays zero, has_<kind> stays False
+                out[kind][i].copy_(torch.from_numpy(np.ascontiguousarray(arr)).reshape(shape))
+                out[f"has_{kind}"][i] = True
+    if not compact:
+        images.div_(255.0)
+    out["key"] = [p.key for p in pairs]
+    return out
+
+
+def to_float_batch(batch: dict) -> dict:
+    """A ``compact`` batch -> the documented float32 batch, on whatever device it is (no-op if already float).
+
+    images uint8 [B,G,N,H,W,3] in [0,255] -> float32 [B,G,N,3,H,W] in [0,1];
+    sky/occ bool -> float32 {0,1}.  Returns a new dict.
+    """
+    out = dict(batch)
+    if out["images"].dtype == torch.uint8:
+        x = out["images"]
+        if x.ndim != 6 or x.shape[-1] != 3:
+            raise ValueError(f"compact images must be uint8 [B,G,N,H,W,3], got {tuple(x.shape)}")
+        out["images"] = x.permute(0, 1, 2, 5, 3, 4).to(torch.float32, memory_format=torch.contiguous_format)
+        out["images"].div_(255.0)
+    for k in ("sky", "occ"):
+        if out[k].dtype == torch.bool:
+            out[k] = out[k].float()
+    return out
+
+
+def _jitter_compact(images: torch.Tensor, jitter: ColorJitter, rng: np.random.Generator) -> None:
+    """Colour jitter of compact uint8 images [B,G,N,H,W,3] in place (float in between, rounded back)."""
+    x = images.permute(0, 1, 2, 5, 3, 4).to(torch.float32, memory_format=torch.contiguous_format).div_(255.0)
+    jitter(x, rng, inplace=True)
+    images.copy_(x.mul_(255.0).round_().permute(0, 1, 2, 4, 5, 3))
+
+
+# ----------------------------------------------------------------------------- the worker stream
+
+
+def _worker_seed(*parts: int) -> list[int]:
+    return [int(p) for p in parts]
+
+
+class FramePairStream(IterableDataset):
+    """Stages 6-10 in one DataLoader worker: yields collated batch dicts (with ``stats``).
+
+    The ``plan`` is set by ``StreamingLoader.set_epoch`` in the main process;
+    workers are started per epoch (persistent_workers=False), so each gets a
+    fresh copy of it.
+    """
+
+    def __init__(self, cfg: LoaderConfig, plan: EpochPlan):
+        super().__init__()
+        self.cfg = cfg
+        self.plan = plan
+
+    def _worker(self) -> tuple[int, bool]:
+        info = get_worker_info()
+        if info is None:
+            return 0, False
+        if info.num_workers != self.plan.num_workers:
+            raise RuntimeError(f"DataLoader has {info.num_workers} workers but the epoch plan was made for "
+                               f"{self.plan.num_workers}")
+        return info.id, True
+
+    def _pairs(self, shards: Sequence[ShardInfo], worker: int, stats: StageStats) -> Iterator[tuple[FramePair, bool]]:
+        """Stages 6-8 for this worker: (FramePair, re-read?) pairs.
+
+        Evaluation: one pass in plan order.  Train: the first pass in plan
+        order, then (only while the consumer still needs samples to fill the
+        quota, i.e. after skips) further passes in a new order each.  Each pass
+        is its own pipeline, so its shuffle buffer is drained before the next
+        starts and "this pass gave nothing usable" is exact.
+        """
+        cfg, plan = self.cfg, self.plan
+        for pass_index in itertools.count():
+            seed = _worker_seed(cfg.seed, plan.epoch, plan.rank, worker, pass_index)
+            if pass_index == 0:
+                order = list(shards)
+            else:
+                order = [shards[i] for i in np.random.default_rng(seed).permutation(len(shards))]
+                log.warning("rank %d worker %d: re-reading its shards (pass %d) to fill its quota of %d batches "
+                            "after skipped samples", plan.rank, worker, pass_index + 1, plan.quotas[worker])
+            raws = TarToSamples(stats)(iter(order))
+            if cfg.train:
+                raws = shuffle_samples(raws, cfg.shuffle_buffer, random.Random(str(seed)))
+            good = 0
+            for pair in DecodeSamples(stats)(raws):
+                good += 1
+                yield pair, pass_index > 0
+            if not cfg.train:
+                return
+            if good == 0:
+                raise RuntimeError(f"rank {plan.rank} worker {worker}: a whole pass over its shards "
+                                   f"{[s.path for s in shards]} gave no usable sample (see the warnings above); "
+                                   f"cannot fill its quota of {plan.quotas[worker]} batches")
+
+    def __iter__(self) -> Iterator[dict]:
+        worker, in_worker = self._worker()
+        if in_worker:
+            cv2.setNumThreads(1)  # one decode thread per worker: workers are the parallelism
+        cfg, plan = self.cfg, self.plan
+        shards = plan.worker_shards[worker]
+        quota = plan.quotas[worker] if plan.quotas is not None else None
+        if not shards or quota == 0:
+            return
+        stats = StageStats()
+        jitter = cfg.jitter if (cfg.augment and cfg.train) else None
+        aug_rng = np.random.default_rng(_worker_seed(cfg.seed, plan.epoch, plan.rank, worker, 2**31 - 1))
+        batch: list[FramePair] = []
+        made = 0
+        for pair, repeated in self._pairs(shards, worker, stats):
+            batch.append(pair)
+            if repeated:
+                stats.add("repeated_samples")
+            if len(batch) == cfg.batch_size:
+                yield self._emit(batch, stats, jitter, aug_rng, in_worker, cfg.compact)
+                made += 1
+                batch = []
+                if quota is not None and made >= quota:
+                    return
+        if batch and not cfg.train:
+            yield self._emit(batch, stats, jitter, aug_rng, in_worker, cfg.compact)
+        elif stats.pending():
+            yield {STATS_ONLY: True, "stats": stats.take()}
+
+    @staticmethod
+    def _emit(batch, stats, jitter, rng, in_worker, compact) -> dict:
+        out = collate(batch, shared_memory=in_worker, compact=compact)
+        if jitter is not None:
+            if compact:
+                _jitter_compact(out["images"], jitter, rng)
+            else:
+                jitter(out["images"], rng, inplace=True)
+        stats.add("samples", len(batch))
+        out["stats"] = stats.take()
+        return out
+
+
+# ----------------------------------------------------------------------------- the loader
+
+
+class StreamingLoader:
+    """Batches of one rank, epoch by epoch.  ``set_epoch(e)`` before each epoch (default 0).
+
+    ``len(loader)`` batches per epoch on this rank; ``num_samples`` samples per
+    epoch on this rank; ``stats`` counters of the current (or last) epoch,
+    ``stats_total`` since construction (keys: ``STAT_KEYS``).
+    """
+
+    def __init__(self, cfg: LoaderConfig, rank: int = 0, world_size: int = 1):
+        self.cfg = cfg
+        self.rank = int(rank)
+        self.world_size = int(world_size)
+        self.shards = read_shard_list(cfg.shards)
+        self.stats = dict.fromkeys(STAT_KEYS, 0)
+        self.stats_total = dict.fromkeys(STAT_KEYS, 0)
+        self.set_epoch(0)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        self.plan = plan_epoch(self.shards, seed=self.cfg.seed, epoch=self.epoch, rank=self.rank,
+                               world_size=self.world_size, num_workers=max(1, self.cfg.num_workers),
+                               batch_size=self.cfg.batch_size, train=self.cfg.train)
+
+    def __len__(self) -> int:
+        return self.plan.n_batches
+
+    @property
+    def num_samples(self) -> int:
+        return self.plan.n_samples
+
+    def _dataloader(self) -> DataLoader:
+        nw = self.cfg.num_workers
+        return DataLoader(
+            FramePairStream(self.cfg, self.plan), batch_size=None, num_workers=nw,
+            persistent_workers=False, pin_memory=self.cfg.pin_memory,
+            prefetch_factor=self.cfg.prefetch_factor if nw > 0 else None,
+        )
+
+    def __iter__(self) -> Iterator[dict]:
+        self.stats = dict.fromkeys(STAT_KEYS, 0)
+        yielded = 0
+        for item in self._dataloader():
+            for k, v in item["stats"].items():
+                self.stats[k] += int(v)
+                self.stats_total[k] += int(v)
+            if item.get(STATS_ONLY):
+                continue
+            yielded += 1
+            yield item
+        if self.cfg.train and yielded != self.plan.n_batches:
+            # the quotas make this impossible unless a worker died; a silent short
+            # epoch would hang the other ranks in DDP, so fail loudly here instead
+            raise RuntimeError(f"rank {self.rank} epoch {self.epoch}: {yielded} batches, "
+                               f"expected {self.plan.n_batches}")
+
+
+def distributed_rank_world() -> tuple[int, int]:
+    """(rank, world size) of torch.distributed when it is initialised, else (0, 1)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def build_loader(cfg: LoaderConfig, rank: int | None = None, world_size: int | None = None) -> StreamingLoader:
+    """The loader of one rank.
+
+    Pass ``accelerator.process_index`` / ``accelerator.num_processes``; left
+    out (None), they are taken from torch.distributed when it is initialised
+    (else 0 and 1), so a DDP run never silently reads the whole set on every
+    rank.  Rank splitting happens here, in the pipeline: ``accelerator.prepare``
+    does not split this loader (TOOLCHAIN.md).  Call ``set_epoch(e)`` with the
+    same e on every rank before each epoch.
+    """
+    if rank is None or world_size is None:
+        d_rank, d_world = distributed_rank_world()
+        rank = d_rank if rank is None else rank
+        world_size = d_world if world_size is None else world_size
+    return StreamingLoader(cfg, rank=rank, world_size=world_size)
