@@ -1,0 +1,221 @@
+"""The Semi-SMD network: ResNet-34 -> semantic adapter -> STST -> depth decoder, and the
+depth-enhanced joint pose network (paper §III, DESIGN.md §5).
+
+Shapes (docs/ARCHITECTURE.md): images [B,G,N,3,H,W] RGB in [0,1], K [B,G,N,3,3] at
+(H, W), E [B,N,4,4] = T_ego_cam; G = 2 (frame 0 target, frame 1 source), N cameras in
+the clockwise ring.  H and W must be multiples of 32 (the five levels and the
+decoder's skips must line up): anything else is refused with ValueError.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, fields
+
+import torch
+import torch.nn as nn
+
+from ..geometry import camera_motion_from_ego, pose_vec_to_mat
+from .adapter import SemanticAdapter
+from .depth_decoder import NUM_SCALES, DepthDecoder, disp_to_depth
+from .pose import PoseNet
+from .resnet import RESNET34_CHANNELS, ResNet34, load_torchvision_resnet34
+from .sam import MobileSAMEncoder, SemanticEncoder, TinySemanticEncoder
+from .stst import STST
+
+__all__ = ["ModelConfig", "SemiSMD"]
+
+_SAM_ENCODERS = ("mobilesam", "tiny")
+
+
+@dataclass
+class ModelConfig:
+    """Configuration of :class:`SemiSMD`; validated on construction (ValueError naming the field)."""
+
+    min_depth: float = 0.1
+    """D_min, metres: the smallest depth the model can output (> 0)."""
+    max_depth: float = 80.0
+    """D_max, metres: the largest depth the model can output (80 nuScenes, 200 DDAD)."""
+    focal_ref: float | None = None
+    """Reference focal length as a fraction of the image width (fx / W), or None for no
+    focal handling.  When set, depth = clamp(d_ref · (fx/W) / focal_ref, D_min, D_max) per
+    image, so a camera with twice the focal length (DDAD CAMERA_01) reports twice the
+    depth for the same image content (SurroundDepth's fx / f_ref rule, made
+    resolution-independent by dividing by W).  Pixels whose scaled depth leaves
+    [D_min, D_max] saturate there."""
+    num_layers: int = 5
+    """Feature levels of the ResNet-34 encoder (64@/2, 64@/4, 128@/8, 256@/16, 512@/32);
+    fixed at 5, present so configs state it."""
+    num_cameras: int = 6
+    """N, cameras in the ring (the STST position code has one entry per frame and camera)."""
+    num_frames: int = 2
+    """G, frames per sample; the temporal attention and the pose net pair exactly 2."""
+    stst_channels: int = 128
+    """C̄: channels inside every STST."""
+    stst_height: int = 12
+    """H̄: grid height inside every STST (each level is resampled to H̄ x W̄)."""
+    stst_width: int = 20
+    """W̄: grid width inside every STST; H̄·W̄ is the attention sequence length."""
+    stst_heads: int = 4
+    """Attention heads in the STST (must divide stst_channels)."""
+    use_stst: bool = True
+    """ST switch: spatial-temporal attention; off -> identity, no STST parameters."""
+    use_sam: bool = True
+    """SAM switch: semantic adapter and the frozen SAM encoder (also needed by the
+    semantic loss); off -> neither exists and sam_features() raises."""
+    use_depth_in_pose: bool = True
+    """DM switch: depth-decoder features ⊙ STST features in the pose net; off -> the
+    pose net sees STST features only and has no alignment convs."""
+    sam_encoder: str = "mobilesam"
+    """'mobilesam' (TinyViT-5M, 1024 px, the paper's) or 'tiny' (small random stand-in
+    with the same [M,256,64,64] output, for tests and the CPU demo)."""
+    sam_checkpoint: str | None = None
+    """Path of MobileSAM's mobile_sam.pt (for 'mobilesam').  None: random weights with a
+    warning (timing and shape tests only)."""
+    resnet_weights: str | None = None
+    """Path of a torchvision resnet34 ImageNet state dict; None: random initialisation."""
+    pose_scale: float = 0.01
+    """Multiplies the pose decoder's 6 outputs (axis-angle rad, translation m), so the
+    initial motion is near identity (Monodepth2 uses 0.01)."""
+    pose_channels: int = 64
+    """P: channels per level after Convs_d in the pose net."""
+
+    def __post_init__(self):
+        def bad(name, why):
+            raise ValueError(f"ModelConfig.{name}={getattr(self, name)!r}: {why}")
+
+        if not (self.min_depth > 0):
+            bad("min_depth", "must be > 0")
+        if not (self.max_depth > self.min_depth):
+            bad("max_depth", f"must be > min_depth ({self.min_depth})")
+        if self.focal_ref is not None and not (self.focal_ref > 0):
+            bad("focal_ref", "must be None or > 0 (a focal length as a fraction of the image width)")
+        if self.num_layers != 5:
+            bad("num_layers", "the ResNet-34 encoder has exactly 5 levels")
+        if self.num_frames != 2:
+            bad("num_frames", "the temporal attention and the pose net pair exactly 2 frames")
+        if self.num_cameras < 2:
+            bad("num_cameras", "spatial attention needs at least 2 cameras")
+        for name in ("stst_channels", "stst_height", "stst_width", "stst_heads", "pose_channels"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                bad(name, "must be a positive integer")
+        if self.stst_channels % self.stst_heads:
+            bad("stst_channels", f"must be divisible by stst_heads ({self.stst_heads})")
+        for name in ("use_stst", "use_sam", "use_depth_in_pose"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, "must be a bool")
+        if self.sam_encoder not in _SAM_ENCODERS:
+            bad("sam_encoder", f"must be one of {_SAM_ENCODERS}")
+        if self.sam_checkpoint is not None and self.sam_encoder != "mobilesam":
+            bad("sam_checkpoint", "only the 'mobilesam' encoder loads a checkpoint")
+        if not (self.pose_scale > 0):
+            bad("pose_scale", "must be > 0")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown fields {unknown}")
+        return cls(**d)
+
+
+class SemiSMD(nn.Module):
+    """Surround-camera metric depth and joint ego-motion network.
+
+    Submodules (parameter-name prefixes): ``encoder`` (ResNet-34), ``sam`` (frozen
+    semantic encoder, SAM switch), ``adapter`` (SAM switch), ``stst`` (ST switch),
+    ``depth_decoder``, ``pose`` (``pose.align`` only with the DM switch).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        if not isinstance(cfg, ModelConfig):
+            raise TypeError(f"SemiSMD expects a ModelConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        chans = RESNET34_CHANNELS
+        self.encoder = ResNet34(with_fc=False)
+        if cfg.resnet_weights is not None:
+            load_torchvision_resnet34(self.encoder, cfg.resnet_weights)
+        self.sam: SemanticEncoder | None = None
+        self.adapter: SemanticAdapter | None = None
+        if cfg.use_sam:
+            self.sam = MobileSAMEncoder(cfg.sam_checkpoint) if cfg.sam_encoder == "mobilesam" else TinySemanticEncoder()
+            self.adapter = SemanticAdapter(chans)
+        self.stst: nn.ModuleList | None = None
+        if cfg.use_stst:
+            self.stst = nn.ModuleList([STST(c, cfg.stst_channels, cfg.stst_height, cfg.stst_width, cfg.stst_heads,
+                                            cfg.num_frames, cfg.num_cameras) for c in chans])
+        self.depth_decoder = DepthDecoder(chans)
+        self.pose = PoseNet(chans, self.depth_decoder.level_feature_channels if cfg.use_depth_in_pose else None,
+                            num_frames=cfg.num_frames, pose_channels=cfg.pose_channels, pose_scale=cfg.pose_scale)
+
+    def sam_features(self, images: torch.Tensor) -> torch.Tensor:
+        """images [M,3,H,W] RGB in [0,1] -> frozen semantic features [M,256,64,64].
+
+        Differentiable with respect to ``images`` (the SAM weights are frozen), so the
+        semantic loss can push gradients through a warped image into depth and pose.
+        """
+        if self.sam is None:
+            raise RuntimeError("SemiSMD.sam_features: the model was built with use_sam=False (no SAM encoder)")
+        return self.sam(images)
+
+    def _check_inputs(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> None:
+        cfg = self.cfg
+        if images.dim() != 6 or images.shape[3] != 3:
+            raise ValueError(f"SemiSMD: images must be [B,G,N,3,H,W], got {tuple(images.shape)}")
+        B, G, N, _, H, W = images.shape
+        if (G, N) != (cfg.num_frames, cfg.num_cameras):
+            raise ValueError(f"SemiSMD: images have G={G}, N={N}; the model is built for "
+                             f"G={cfg.num_frames}, N={cfg.num_cameras}")
+        if H % 32 or W % 32:
+            raise ValueError(f"SemiSMD: image size H={H}, W={W} must be multiples of 32 "
+                             f"(e.g. 448x800, 384x640); resize or crop the input")
+        if K.shape != (B, G, N, 3, 3):
+            raise ValueError(f"SemiSMD: K must be [B={B},G={G},N={N},3,3], got {tuple(K.shape)}")
+        if E.shape != (B, N, 4, 4):
+            raise ValueError(f"SemiSMD: E must be [B={B},N={N},4,4], got {tuple(E.shape)}")
+        lo, hi = torch.aminmax(images.detach())
+        if lo < -1e-3 or hi > 1 + 1e-3:
+            raise ValueError(f"SemiSMD: images must be RGB in [0,1], got values in [{lo.item():.3g}, {hi.item():.3g}]")
+
+    def forward(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> dict:
+        """images [B,G,N,3,H,W] in [0,1], K [B,G,N,3,3], E [B,N,4,4] (T_ego_cam) -> dict:
+
+        * ``disp``: 4 x [B,G,N,1,H/2^s,W/2^s] sigmoid disparity, s = 0..3 (float32);
+        * ``depth``: same shapes, metric depth in [min_depth, max_depth] metres (float32);
+        * ``axisangle``, ``translation``: [B,3] ego motion T_src_tgt (target ego -> source ego);
+        * ``T_src_tgt``: [B,4,4]; ``T_cam``: [B,N,4,4] = inv(E) @ T_src_tgt @ E (float32).
+        """
+        self._check_inputs(images, K, E)
+        cfg = self.cfg
+        B, G, N, _, H, W = images.shape
+        M = B * G * N
+        flat = images.reshape(M, 3, H, W)
+        feats = self.encoder(flat)
+        if self.adapter is not None:
+            with torch.no_grad():  # frozen and its input needs no gradient here: keep no activations
+                seg = self.sam(flat)
+            feats = self.adapter(feats, seg, (H, W))
+        if self.stst is not None:
+            feats = [m(f.reshape(B, G, N, *f.shape[1:])).reshape(f.shape) for m, f in zip(self.stst, feats)]
+        disps, dec_feats = self.depth_decoder(feats)
+        focal_scale = None
+        if cfg.focal_ref is not None:
+            focal_scale = (K[..., 0, 0].float() / W / cfg.focal_ref).reshape(M)
+        disp_out, depth_out = [], []
+        for s in range(NUM_SCALES):
+            d = disps[s].float()
+            depth = disp_to_depth(d, cfg.min_depth, cfg.max_depth, focal_scale)
+            disp_out.append(d.reshape(B, G, N, *d.shape[1:]))
+            depth_out.append(depth.reshape(B, G, N, *depth.shape[1:]))
+        axisangle, translation = self.pose(feats, dec_feats if cfg.use_depth_in_pose else None, B, N)
+        with torch.autocast(device_type=images.device.type, enabled=False):
+            axisangle, translation = axisangle.float(), translation.float()
+            T_src_tgt = pose_vec_to_mat(axisangle, translation)
+            T_cam = camera_motion_from_ego(T_src_tgt, E.float())
+        return {"disp": disp_out, "depth": depth_out, "axisangle": axisangle, "translation": translation,
+                "T_src_tgt": T_src_tgt, "T_cam": T_cam}

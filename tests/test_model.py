@@ -1,0 +1,493 @@
+"""Tests of the Semi-SMD network (semismd.model) on random tensors of the batch shapes.
+
+Independent references: numpy float64 matrix algebra for the poses, hard-coded facts
+of torchvision's resnet34 (torchvision itself cannot be installed here), closed forms
+for the depth mapping and SAM preprocessing.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from semismd.model import ModelConfig, ResNet34, SemiSMD, TinySemanticEncoder, load_torchvision_resnet34
+from semismd.model.resnet import torchvision_resnet34_shapes
+from semismd.model.sam import MobileSAMEncoder, sam_content_grid
+
+H, W = 64, 96
+# Small STST grid: the tests exercise the wiring, not the capacity.
+SMALL = dict(sam_encoder="tiny", stst_channels=32, stst_height=4, stst_width=6, stst_heads=4, pose_channels=16)
+
+
+def _rot(axis: str, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    if axis == "z":
+        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    if axis == "y":
+        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def rig_extrinsics(N: int) -> np.ndarray:
+    """E [N,4,4] = T_ego_cam of a clockwise ring: camera n looks at yaw -2πn/N, mounted 1 m out.
+
+    The OpenCV camera (x right, y down, z forward) is turned into the ego frame
+    (x forward, y left, z up) by ``R0`` (cam z -> ego x, cam x -> ego -y, cam y -> ego -z).
+    """
+    R0 = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], dtype=np.float64)
+    E = np.zeros((N, 4, 4))
+    for n in range(N):
+        yaw = -2 * math.pi * n / N
+        Rz = _rot("z", yaw)
+        E[n, :3, :3] = Rz @ R0 @ _rot("x", 0.05 * n)  # small extra tilt per camera: not all alike
+        E[n, :3, 3] = Rz @ np.array([1.0, 0.0, 1.5]) + np.array([0.3 * n, 0.0, 0.0])
+        E[n, 3, 3] = 1
+    return E
+
+
+def make_batch(B: int, N: int = 6, h: int = H, w: int = W, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    images = torch.rand(B, 2, N, 3, h, w, generator=g)
+    K = torch.zeros(B, 2, N, 3, 3)
+    K[..., 0, 0] = 0.8 * w
+    K[..., 1, 1] = 0.8 * w
+    K[..., 0, 2] = (w - 1) / 2
+    K[..., 1, 2] = (h - 1) / 2
+    K[..., 2, 2] = 1
+    E = torch.from_numpy(rig_extrinsics(N)).float().expand(B, N, 4, 4).clone()
+    return images, K, E
+
+
+def count(model: torch.nn.Module, prefix: str | None = None) -> int:
+    return sum(p.numel() for n, p in model.named_parameters() if prefix is None or n.startswith(prefix + "."))
+
+
+# --------------------------------------------------------------------------- shapes, inputs
+
+@pytest.mark.parametrize("B", [1, 2])
+def test_output_shapes(B):
+    torch.manual_seed(0)
+    model = SemiSMD(ModelConfig(min_depth=0.5, max_depth=60.0, **SMALL))
+    with torch.no_grad():
+        out = model(*make_batch(B))
+    assert len(out["disp"]) == len(out["depth"]) == 4
+    for s in range(4):
+        shape = (B, 2, 6, 1, H // 2**s, W // 2**s)
+        assert out["disp"][s].shape == shape and out["depth"][s].shape == shape
+        assert out["disp"][s].dtype == out["depth"][s].dtype == torch.float32
+        assert 0 < out["disp"][s].min() and out["disp"][s].max() < 1
+        assert 0.5 <= out["depth"][s].min() and out["depth"][s].max() <= 60.0
+        # metric depth is the closed-form inverse-depth map of the sigmoid (no focal_ref)
+        inv = 1 / 60.0 + (1 / 0.5 - 1 / 60.0) * out["disp"][s]
+        torch.testing.assert_close(out["depth"][s], 1 / inv)
+    assert out["axisangle"].shape == out["translation"].shape == (B, 3)
+    assert out["T_src_tgt"].shape == (B, 4, 4) and out["T_cam"].shape == (B, 6, 4, 4)
+    # pose_scale keeps the initial motion small
+    assert out["translation"].abs().max() < 0.5 and out["axisangle"].abs().max() < 0.5
+
+
+@pytest.mark.parametrize("h,w", [(64, 100), (72, 96), (48, 64)])
+def test_sizes_not_multiple_of_32_are_refused(h, w):
+    model = SemiSMD(ModelConfig(**SMALL))
+    with pytest.raises(ValueError, match=f"H={h}, W={w} must be multiples of 32"):
+        model(*make_batch(1, h=h, w=w))
+
+
+def test_bad_inputs_are_refused():
+    model = SemiSMD(ModelConfig(**SMALL))
+    images, K, E = make_batch(1)
+    with pytest.raises(ValueError, match="K must be"):
+        model(images, K[:, 0], E)
+    with pytest.raises(ValueError, match="E must be"):
+        model(images, K, E[:, :5])
+    with pytest.raises(ValueError, match=r"in \[0,1\]"):
+        model(images * 255, K, E)
+    with pytest.raises(ValueError, match="N=5"):
+        model(*make_batch(1, N=5))
+
+
+@pytest.mark.parametrize("field,value", [("min_depth", 0.0), ("max_depth", 0.05), ("num_layers", 4),
+                                         ("stst_heads", 3), ("sam_encoder", "vit_h"), ("focal_ref", -1.0),
+                                         ("pose_scale", 0.0), ("num_frames", 3), ("use_sam", 1)])
+def test_config_validation_names_the_field(field, value):
+    with pytest.raises(ValueError, match=f"ModelConfig\\..*{field}"):
+        ModelConfig(**{field: value})
+
+
+# --------------------------------------------------------------------------- gradients
+
+@pytest.fixture(scope="module")
+def trained_step():
+    """One forward/backward of the full model (all switches on) at 64x96, N = 6."""
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    model = SemiSMD(ModelConfig(**SMALL))
+    model.train()
+    images, K, E = make_batch(1, seed=3)
+    out = model(images, K, E)
+    loss = sum(d.mean() for d in out["depth"]) + out["axisangle"].pow(2).sum() + out["translation"].abs().sum()
+    loss.backward()
+    return model, out, E
+
+
+def test_every_trainable_parameter_gets_a_gradient(trained_step):
+    model = trained_step[0]
+    trainable = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    assert trainable
+    missing = [n for n, p in trainable if p.grad is None]
+    assert not missing, f"no gradient (DDP would need find_unused_parameters): {missing}"
+    nonfinite = [n for n, p in trainable if not torch.isfinite(p.grad).all()]
+    assert not nonfinite
+    zero = [n for n, p in trainable if p.grad.abs().max() == 0]
+    assert len(zero) <= 0.02 * len(trainable), f"all-zero gradients: {zero}"
+    # the same holds module by module, so no block is silently bypassed
+    for prefix in ("encoder", "adapter", "stst", "depth_decoder", "pose"):
+        assert any(n.startswith(prefix + ".") for n, _ in trainable)
+        assert all(p.grad.abs().sum() > 0 for n, p in trainable if n.startswith(prefix + ".")
+                   and n.endswith("weight")), prefix
+
+
+def test_frozen_sam_encoder_gets_no_gradient_and_stays_in_eval(trained_step):
+    model = trained_step[0]
+    sam_params = list(model.sam.parameters())
+    assert sam_params and all(not p.requires_grad and p.grad is None for p in sam_params)
+    assert model.training and not model.sam.training  # model.train() did not unfreeze it
+    model.train()
+    assert not model.sam.training
+
+
+def test_sam_features_pass_gradient_to_the_input_not_the_weights():
+    model = SemiSMD(ModelConfig(**SMALL))
+    x = torch.rand(2, 3, H, W, requires_grad=True)
+    feat = model.sam_features(x)
+    assert feat.shape == (2, 256, 64, 64)
+    feat.abs().mean().backward()
+    assert x.grad is not None and x.grad.abs().sum() > 0
+    assert all(p.grad is None for p in model.sam.parameters())
+
+
+def test_sam_preprocessing_closed_form():
+    """Resize longest side, SAM mean/std in 0..255 units, zero padding bottom/right."""
+    enc = TinySemanticEncoder()
+    img = torch.full((1, 3, 48, 80), 0.6)
+    x = enc.preprocess(img)
+    h = int(48 * 128 / 80 + 0.5)  # 77 rows of content in the 128 x 128 square
+    expect = (0.6 * 255 - torch.tensor([123.675, 116.28, 103.53])) / torch.tensor([58.395, 57.12, 57.375])
+    assert x.shape == (1, 3, 128, 128)
+    torch.testing.assert_close(x[0, :, :h, :], expect.view(3, 1, 1).expand(3, h, 128), rtol=1e-5, atol=1e-5)
+    assert (x[0, :, h:, :] == 0).all()
+    assert sam_content_grid(448, 800) == (36, 64) and sam_content_grid(800, 448) == (64, 36)
+
+
+def test_mobilesam_encoder_without_checkpoint_warns_and_is_frozen():
+    with pytest.warns(UserWarning, match="random-initialised"):
+        enc = MobileSAMEncoder(None)
+    assert enc.input_size == 1024 and all(not p.requires_grad for p in enc.parameters())
+    with pytest.raises(FileNotFoundError, match="nowhere.pt"):
+        MobileSAMEncoder("/nonexistent/nowhere.pt")
+
+
+# --------------------------------------------------------------------------- switches
+
+def _modules_by_prefix(model):
+    prefixes = ("encoder", "sam", "adapter", "stst", "depth_decoder", "pose.align", "pose")
+    counts = {}
+    for n, p in model.named_parameters():
+        key = next(pre for pre in prefixes if n.startswith(pre + "."))
+        counts[key] = counts.get(key, 0) + p.numel()
+    return counts
+
+
+@pytest.mark.parametrize("switch,removed", [("use_stst", {"stst"}), ("use_sam", {"sam", "adapter"}),
+                                            ("use_depth_in_pose", {"pose.align"})])
+def test_each_switch_removes_exactly_its_parameters_and_runs(switch, removed):
+    torch.manual_seed(0)
+    cfg = dict(SMALL, num_cameras=2)
+    full = _modules_by_prefix(SemiSMD(ModelConfig(**cfg)))
+    assert set(full) == {"encoder", "sam", "adapter", "stst", "depth_decoder", "pose.align", "pose"}
+    assert all(v > 0 for v in full.values())
+    model = SemiSMD(ModelConfig(**cfg, **{switch: False}))
+    off = _modules_by_prefix(model)
+    assert set(off) == set(full) - removed
+    assert all(off[k] == full[k] for k in off)  # nothing else changed
+    assert count(model) == sum(full.values()) - sum(full[k] for k in removed)
+    model.train()
+    out = model(*make_batch(1, N=2))
+    (sum(d.mean() for d in out["depth"]) + out["translation"].sum() + out["axisangle"].sum()).backward()
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing
+    if switch == "use_sam":
+        with pytest.raises(RuntimeError, match="use_sam=False"):
+            model.sam_features(torch.rand(1, 3, H, W))
+
+
+# --------------------------------------------------------------------------- focal length
+
+def test_doubled_focal_length_doubles_metric_depth():
+    """focal_ref rule: same image content, fx twice as large -> depth twice as large."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(min_depth=0.01, max_depth=1e4, focal_ref=0.8, num_cameras=2, **SMALL)
+    model = SemiSMD(cfg).eval()
+    images, K, E = make_batch(1, N=2)
+    K2 = K.clone()
+    K2[:, :, 1, 0, 0] *= 2  # camera 1 in both frames: twice the focal length
+    with torch.no_grad():
+        a, b = model(images, K, E), model(images, K2, E)
+    for s in range(4):
+        torch.testing.assert_close(b["disp"][s], a["disp"][s])  # the network saw the same images
+        torch.testing.assert_close(b["depth"][s][:, :, 0], a["depth"][s][:, :, 0])
+        torch.testing.assert_close(b["depth"][s][:, :, 1], 2 * a["depth"][s][:, :, 1])
+    # fx / W == focal_ref: the plain mapping; the scale is relative to the width, so it
+    # does not depend on the resolution
+    inv = 1 / 1e4 + (1 / 0.01 - 1 / 1e4) * a["disp"][0]
+    torch.testing.assert_close(a["depth"][0], 1 / inv)
+    # scaled depths saturate at the range limits
+    narrow = SemiSMD(ModelConfig(min_depth=0.5, max_depth=3.0, focal_ref=0.1, num_cameras=2, **SMALL)).eval()
+    with torch.no_grad():
+        d = narrow(images, K, E)["depth"][0]
+    assert d.max() <= 3.0 and (d == 3.0).float().mean() > 0.5  # scale 8: most pixels clamp
+
+
+# --------------------------------------------------------------------------- poses
+
+def test_camera_motion_is_inv_E_P_E(trained_step):
+    _, out, E = trained_step
+    T = out["T_src_tgt"].detach().double().numpy()
+    Tc = out["T_cam"].detach().double().numpy()
+    En = E.double().numpy()
+    for b in range(T.shape[0]):
+        for n in range(En.shape[1]):
+            ref = np.linalg.inv(En[b, n]) @ T[b] @ En[b, n]
+            np.testing.assert_allclose(Tc[b, n], ref, atol=1e-5)
+    # T_src_tgt is the rotation vector + translation the model reports
+    aa = out["axisangle"].detach().double().numpy()[0]
+    theta = np.linalg.norm(aa)
+    k = aa / theta
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    R = np.eye(3) + math.sin(theta) * Kx + (1 - math.cos(theta)) * Kx @ Kx
+    np.testing.assert_allclose(T[0, :3, :3], R, atol=1e-6)
+    np.testing.assert_allclose(T[0, :3, 3], out["translation"].detach().double().numpy()[0], atol=1e-7)
+
+
+def test_pure_ego_translation_moves_every_camera_by_the_same_world_displacement():
+    """Force the pose net to output a pure translation t; every camera must see the
+    static world shift by the same ego displacement, and its own centre move by t."""
+    torch.manual_seed(0)
+    N = 6
+    model = SemiSMD(ModelConfig(**SMALL, use_sam=False, use_stst=False)).eval()
+    t = np.array([1.2, -0.3, 0.05])  # target ego -> source ego
+    last = model.pose.decoder[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([0, 0, 0, *t], dtype=torch.float32) / model.cfg.pose_scale)
+        out = model(*make_batch(1, N=N))
+    np.testing.assert_allclose(out["axisangle"][0].numpy(), 0, atol=1e-7)
+    np.testing.assert_allclose(out["translation"][0].numpy(), t, rtol=1e-5)
+    Tc = out["T_cam"][0].double().numpy()
+    E = rig_extrinsics(N)
+    world = np.random.default_rng(0).uniform(-20, 20, size=(50, 3))  # static points, target ego frame
+    world_h = np.c_[world, np.ones(50)].T
+    for n in range(N):
+        R_n = E[n, :3, :3]
+        np.testing.assert_allclose(Tc[n, :3, :3], np.eye(3), atol=1e-6)  # no rotation in any camera
+        np.testing.assert_allclose(R_n @ Tc[n, :3, 3], t, atol=1e-5)  # camera-frame shift = ego shift
+        p_tgt = np.linalg.inv(E[n]) @ world_h  # the points in target camera n
+        p_src = Tc[n] @ p_tgt  # ... in source camera n
+        # seen back in the ego frame: every camera reports the points at T_src_tgt · X = X + t
+        np.testing.assert_allclose((E[n] @ p_src)[:3].T, world + t, atol=1e-4)
+        # the camera centre: source camera n sits where its target counterpart is, moved by -t
+        # in the source ego frame (the ego moved forward, static points moved back by t)
+        c_tgt_in_src_cam = Tc[n] @ np.array([0, 0, 0, 1.0])
+        np.testing.assert_allclose((E[n] @ c_tgt_in_src_cam)[:3], E[n, :3, 3] + t, atol=1e-5)
+
+
+# --------------------------------------------------------------------------- ResNet-34
+
+# torchvision.models.resnet34().state_dict(): 218 entries (num_batches_tracked included),
+# 21,797,672 parameters.  A subset of keys with their shapes, written down from torchvision.
+TORCHVISION_RESNET34_SAMPLE = {
+    "conv1.weight": (64, 3, 7, 7), "bn1.weight": (64,), "bn1.running_var": (64,), "bn1.num_batches_tracked": (),
+    "layer1.0.conv1.weight": (64, 64, 3, 3), "layer1.2.bn2.bias": (64,),
+    "layer2.0.conv1.weight": (128, 64, 3, 3), "layer2.0.downsample.0.weight": (128, 64, 1, 1),
+    "layer2.0.downsample.1.running_mean": (128,), "layer2.3.conv2.weight": (128, 128, 3, 3),
+    "layer3.0.downsample.0.weight": (256, 128, 1, 1), "layer3.5.bn1.weight": (256,),
+    "layer4.0.conv1.weight": (512, 256, 3, 3), "layer4.0.downsample.0.weight": (512, 256, 1, 1),
+    "layer4.2.conv2.weight": (512, 512, 3, 3), "layer4.2.bn2.running_var": (512,),
+    "fc.weight": (1000, 512), "fc.bias": (1000,),
+}
+
+
+def test_resnet34_matches_torchvision_facts():
+    shapes = torchvision_resnet34_shapes()
+    assert len(shapes) == 218
+    for k, s in TORCHVISION_RESNET34_SAMPLE.items():
+        assert shapes[k] == s, k
+    assert not any(k.startswith("layer1.0.downsample") or k.startswith("layer2.1.downsample") for k in shapes)
+    blocks = {int(k.split(".")[1]) for k in shapes if k.startswith("layer3.")}
+    assert blocks == set(range(6))  # 3-4-6-3 blocks
+    net = ResNet34(with_fc=True)
+    assert count(net) == 21_797_672
+    assert count(ResNet34()) == 21_797_672 - (512 * 1000 + 1000)
+    feats = ResNet34()(torch.rand(2, 3, 64, 96))
+    assert [tuple(f.shape) for f in feats] == [(2, 64, 32, 48), (2, 64, 16, 24), (2, 128, 8, 12),
+                                               (2, 256, 4, 6), (2, 512, 2, 3)]
+
+
+def test_resnet34_weights_load_from_a_torchvision_file(tmp_path):
+    torch.manual_seed(0)
+    src = ResNet34(with_fc=True)
+    path = tmp_path / "resnet34.pth"
+    torch.save(src.state_dict(), path)
+    model = SemiSMD(ModelConfig(**SMALL, resnet_weights=str(path)))
+    for k, v in model.encoder.state_dict().items():
+        torch.testing.assert_close(v, src.state_dict()[k], rtol=0, atol=0)
+    assert model.encoder.fc is None
+    sd = src.state_dict()
+    sd.pop("layer3.2.conv1.weight")
+    bad = tmp_path / "bad.pth"
+    torch.save(sd, bad)
+    with pytest.raises(ValueError, match=r"bad.pth.*layer3.2.conv1.weight"):
+        load_torchvision_resnet34(ResNet34(), bad)
+    sd = src.state_dict()
+    sd["fc.weight"] = torch.zeros(10, 512)
+    torch.save(sd, bad)
+    with pytest.raises(ValueError, match="fc.weight"):
+        load_torchvision_resnet34(ResNet34(), bad)
+    with pytest.raises(FileNotFoundError, match="missing.pth"):
+        SemiSMD(ModelConfig(**SMALL, resnet_weights=str(tmp_path / "missing.pth")))
+
+
+# --------------------------------------------------------------------------- STST, adapter wiring
+
+def test_stst_attends_to_the_clockwise_neighbour_and_the_other_frame():
+    """Output (g, n) may depend only on inputs (g, n), (g, (n+1) % N) and (1-g, n)."""
+    from semismd.model.stst import STST
+
+    torch.manual_seed(0)
+    N = 4
+    stst = STST(8, channels=8, height=2, width=3, heads=2, num_frames=2, num_cameras=N).double()
+    x = torch.randn(1, 2, N, 8, 4, 6, dtype=torch.float64)
+    base = stst(x)
+    for g in range(2):
+        for n in range(N):
+            x2 = x.clone()
+            x2[0, g, n] += torch.randn(8, 4, 6, dtype=torch.float64)
+            changed = (stst(x2) - base).abs().amax(dim=(3, 4, 5))[0] > 1e-9  # [G, N]
+            expect = torch.zeros(2, N, dtype=torch.bool)
+            expect[g, n] = True  # itself (query and residual)
+            expect[g, (n - 1) % N] = True  # camera n-1 uses camera n as key/value
+            expect[1 - g, n] = True  # the other frame uses this frame as key/value
+            assert torch.equal(changed, expect), (g, n, changed)
+
+
+def test_stst_matches_explicit_multi_head_attention():
+    from semismd.model.stst import STST
+
+    torch.manual_seed(1)
+    N, C, h, w, heads = 3, 8, 2, 2, 2
+    stst = STST(C, channels=C, height=h, width=w, heads=heads, num_frames=2, num_cameras=N).double()
+    x = torch.randn(1, 2, N, C, h, w, dtype=torch.float64)  # level already at the STST grid
+    out = stst(x)
+    # reference, written out with explicit softmax per head
+    y = torch.einsum("oc,bgnchw->bgnohw", stst.down.weight[:, :, 0, 0], x) + stst.down.bias.view(1, 1, 1, C, 1, 1)
+    y = y + stst.pos_code
+    tok = y.flatten(4).transpose(-1, -2)  # [1, 2, N, T, C]
+    qkv = tok @ stst.w_in.weight.T + stst.w_in.bias
+    q, k, v = qkv[..., :C], qkv[..., C:2 * C], qkv[..., 2 * C:]
+    d = C // heads
+
+    def attn(qi, ki, vi):
+        outs = []
+        for hd in range(heads):
+            sl = slice(hd * d, (hd + 1) * d)
+            a = torch.softmax(qi[:, sl] @ ki[:, sl].T / math.sqrt(d), dim=-1)
+            outs.append(a @ vi[:, sl])
+        return torch.cat(outs, dim=-1)
+
+    ref = torch.zeros_like(x)
+    for g in range(2):
+        for n in range(N):
+            a_n = attn(q[0, g, n], k[0, g, (n + 1) % N], v[0, g, (n + 1) % N])
+            a_g = attn(q[0, g, n], k[0, 1 - g, n], v[0, 1 - g, n])
+            z = torch.nn.functional.layer_norm(torch.cat([a_n, a_g], -1), (2 * C,), stst.norm.weight, stst.norm.bias)
+            z = torch.relu(z @ stst.w_0.weight.T + stst.w_0.bias) @ stst.w_out.weight.T + stst.w_out.bias
+            z = z.T.reshape(C, h, w)
+            ref[0, g, n] = x[0, g, n] + torch.einsum("oc,chw->ohw", stst.up.weight[:, :, 0, 0], z) \
+                + stst.up.bias.view(C, 1, 1)
+    torch.testing.assert_close(out, ref)
+
+
+def test_adapter_uses_only_the_sam_cells_covering_the_image():
+    from semismd.model.adapter import SemanticAdapter
+
+    torch.manual_seed(0)
+    adapter = SemanticAdapter((8, 16)).double()
+    feats = [torch.randn(1, 8, 32, 64, dtype=torch.float64), torch.randn(1, 16, 8, 16, dtype=torch.float64)]
+    seg = torch.randn(1, 256, 64, 64, dtype=torch.float64)
+    base = adapter(feats, seg, (64, 128))  # content = top 32 of the 64 SAM rows
+    assert [b.shape for b in base] == [f.shape for f in feats]
+    pad = seg.clone()
+    pad[:, :, 32:] += 10.0
+    for a, b in zip(adapter(feats, pad, (64, 128)), base):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    content = seg.clone()
+    content[:, :, :32] += 1.0
+    for a, b in zip(adapter(feats, content, (64, 128)), base):
+        assert (a - b).abs().max() > 1e-3
+
+
+# --------------------------------------------------------------------------- benchmark job
+
+def test_benchmark_quick_smoke(tmp_path, capsys):
+    """Runs the benchmark job's --quick path in-process; checks the report, not the timings."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "jobs" / "benchmark_model.py"
+    spec = importlib.util.spec_from_file_location("benchmark_model", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    torch.set_num_threads(1)
+    out = tmp_path / "bench.json"
+    bench.main(["--quick", "--devices", "cpu", "--json", str(out)])
+    report = json.loads(out.read_text())
+    assert "fwd+bwd ms" in capsys.readouterr().out
+    (r,) = report["results"]
+    assert (r["device"], r["height"], r["width"], r["sam"]) == ("cpu", 64, 96, "tiny")
+    for key in ("forward_ms", "forward_backward_ms", "infer_ms_per_sample", "train_peak_rss_increase_mib"):
+        assert r[key] > 0 and math.isfinite(r[key])
+    model = SemiSMD(ModelConfig(sam_encoder="tiny"))
+    p = report["params"]["cpu"]
+    assert p["total"] == count(model) and p["frozen"] == count(model, "sam")
+    assert p["trainable"] + p["frozen"] == p["total"] and sum(p["by_module"].values()) == p["total"]
+    assert not list(tmp_path.glob(".tmp-*"))  # atomic write left no temp file
+
+
+def test_bf16_autocast_keeps_depth_and_pose_in_fp32():
+    torch.manual_seed(0)
+    model = SemiSMD(ModelConfig(**SMALL, num_cameras=2))
+    images, K, E = make_batch(1, N=2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(images, K, E)
+    assert all(d.dtype == torch.float32 for d in out["disp"] + out["depth"])
+    assert out["translation"].dtype == out["T_cam"].dtype == torch.float32
+    (sum(d.mean() for d in out["depth"]) + out["translation"].sum() + out["axisangle"].sum()).backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters() if p.requires_grad)
+
+
+@pytest.mark.slow
+def test_mobilesam_encoder_inside_the_model():
+    """The real TinyViT path (1024-px preprocessing) end to end; ~10-30 s on CPU."""
+    torch.manual_seed(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = SemiSMD(ModelConfig(**dict(SMALL, sam_encoder="mobilesam"), num_cameras=2))
+    out = model(*make_batch(1, N=2))
+    assert out["depth"][0].shape == (1, 2, 2, 1, H, W)
+    x = torch.rand(1, 3, H, W, requires_grad=True)
+    model.sam_features(x).mean().backward()
+    assert x.grad.abs().sum() > 0 and all(p.grad is None for p in model.sam.parameters())

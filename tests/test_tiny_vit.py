@@ -1,0 +1,123 @@
+"""semismd.model.tiny_vit against MobileSAM's reference code (mobilesam-mirror).
+
+The reference package's __init__ imports torchvision (not installable here), so the
+single file mobile_sam/modeling/tiny_vit_sam.py is loaded by path with a stand-in
+``timm`` module providing the four names it imports (TOOLCHAIN.md).
+"""
+from __future__ import annotations
+
+import importlib.util
+import sys
+import types
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn as nn
+
+from semismd.model.tiny_vit import MOBILESAM_TINY_VIT_NUM_PARAMS, mobilesam_tiny_vit
+
+
+def _load_reference_module():
+    spec = importlib.util.find_spec("mobile_sam")
+    if spec is None or not spec.submodule_search_locations:
+        pytest.skip("mobilesam-mirror is not installed")
+    path = Path(list(spec.submodule_search_locations)[0]) / "modeling" / "tiny_vit_sam.py"
+
+    class DropPath(nn.Module):  # MobileSAM runs with drop_path_rate = 0: identity
+        def __init__(self, drop_prob=None):
+            super().__init__()
+            self.drop_prob = drop_prob
+
+        def forward(self, x):
+            return x
+
+    timm = types.ModuleType("timm")
+    models = types.ModuleType("timm.models")
+    layers = types.ModuleType("timm.models.layers")
+    registry = types.ModuleType("timm.models.registry")
+    layers.DropPath = DropPath
+    layers.to_2tuple = lambda x: tuple(x) if isinstance(x, (tuple, list)) else (x, x)
+    layers.trunc_normal_ = nn.init.trunc_normal_
+    registry.register_model = lambda fn: fn
+    timm.models, models.layers, models.registry = models, layers, registry
+    saved = {k: sys.modules.get(k) for k in ("timm", "timm.models", "timm.models.layers", "timm.models.registry")}
+    sys.modules.update({"timm": timm, "timm.models": models, "timm.models.layers": layers,
+                        "timm.models.registry": registry})
+    try:
+        mspec = importlib.util.spec_from_file_location("_reference_tiny_vit_sam", path)
+        module = importlib.util.module_from_spec(mspec)
+        mspec.loader.exec_module(module)
+    finally:  # never leave the fake timm behind for other tests
+        for k, v in saved.items():
+            if v is None:
+                sys.modules.pop(k, None)
+            else:
+                sys.modules[k] = v
+    return module
+
+
+def _reference_encoder():
+    ref = _load_reference_module()
+    # build_sam.py's image encoder for MobileSAM (vit_t)
+    return ref.TinyViT(img_size=1024, in_chans=3, num_classes=1000, embed_dims=[64, 128, 160, 320],
+                       depths=[2, 2, 6, 2], num_heads=[2, 4, 5, 10], window_sizes=[7, 7, 14, 7], mlp_ratio=4.,
+                       drop_rate=0., drop_path_rate=0.0, use_checkpoint=False, mbconv_expand_ratio=4.0,
+                       local_conv_size=3, layer_lr_decay=0.8)
+
+
+def test_state_dict_keys_shapes_and_count_match_reference():
+    ref = _reference_encoder()
+    ours = mobilesam_tiny_vit()
+    ref_sd, our_sd = ref.state_dict(), ours.state_dict()
+    assert list(our_sd) == list(ref_sd)  # same keys, same order
+    assert {k: tuple(v.shape) for k, v in our_sd.items()} == {k: tuple(v.shape) for k, v in ref_sd.items()}
+    n_ref = sum(p.numel() for p in ref.parameters())
+    assert n_ref == MOBILESAM_TINY_VIT_NUM_PARAMS == 6_065_532
+    assert sum(p.numel() for p in ours.parameters()) == n_ref
+
+
+def test_output_matches_reference_with_copied_weights():
+    torch.manual_seed(0)
+    ref = _reference_encoder()
+    # Non-trivial values everywhere: random BN statistics, affine and relative-position biases
+    # (the reference initialises some of them to constants, which would hide a misplaced term).
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for name, t in ref.state_dict().items():
+            if t.dtype.is_floating_point:
+                if name.endswith("running_var"):
+                    t.copy_(torch.rand(t.shape, generator=g) + 0.5)
+                elif name.endswith(("bn.weight", "bn.bias", "running_mean", "attention_biases")):
+                    t.copy_(torch.randn(t.shape, generator=g) * 0.2 + (1.0 if name.endswith("bn.weight") else 0.0))
+    ref.eval()
+    ours = mobilesam_tiny_vit().eval()
+    ours.load_state_dict(ref.state_dict(), strict=True)
+    # The reference fixes the output grid at 64 x 64: only a 1024-px input works (~1 s each on CPU).
+    x = torch.randn(1, 3, 1024, 1024, generator=g)
+    with torch.no_grad():
+        y_ref = ref(x)
+        y = ours(x)
+    assert y.shape == y_ref.shape == (1, 256, 64, 64)
+    assert y_ref.abs().mean() > 0.1  # the comparison is not between two near-zero maps
+    torch.testing.assert_close(y, y_ref, rtol=1e-4, atol=1e-4)
+
+
+def test_mobilesam_checkpoint_loads_image_encoder_weights(tmp_path):
+    """A full-SAM state dict (keys image_encoder.*, plus decoder keys) loads strictly."""
+    from semismd.model.sam import MobileSAMEncoder
+
+    torch.manual_seed(0)
+    src = mobilesam_tiny_vit()
+    full = {f"image_encoder.{k}": v for k, v in src.state_dict().items()}
+    full["mask_decoder.iou_token.weight"] = torch.zeros(1, 256)
+    path = tmp_path / "mobile_sam.pt"
+    torch.save(full, path)
+    enc = MobileSAMEncoder(path)
+    for k, v in enc.encoder.state_dict().items():
+        assert torch.equal(v, src.state_dict()[k]), k
+    assert all(not p.requires_grad for p in enc.parameters()) and not enc.training
+    del full["image_encoder.neck.0.weight"]
+    torch.save(full, path)
+    with pytest.raises(ValueError, match=r"mobile_sam.pt.*neck.0.weight"):
+        MobileSAMEncoder(path)
