@@ -536,8 +536,6 @@ class FramePairStream(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         worker, in_worker = self._worker()
-        if in_worker:
-            cv2.setNumThreads(1)  # one decode thread per worker: workers are the parallelism
         cfg, plan = self.cfg, self.plan
         shards = plan.worker_shards[worker]
         quota = plan.quotas[worker] if plan.quotas is not None else None
@@ -611,6 +609,13 @@ class StreamingLoader:
 
     def _dataloader(self) -> DataLoader:
         nw = self.cfg.num_workers
+        if nw > 0:
+            # One OpenCV thread, set here in the parent BEFORE the workers fork: the workers are
+            # the decoding parallelism.  Calling cv2.setNumThreads inside a forked worker
+            # deadlocks (pthread_cond_destroy on the pool the child inherited without its
+            # threads) whenever this process has used OpenCV's thread pool before; stopping the
+            # pool here, where its threads are alive, leaves the children nothing to tear down.
+            cv2.setNumThreads(1)
         return DataLoader(
             FramePairStream(self.cfg, self.plan), batch_size=None, num_workers=nw,
             persistent_workers=False, pin_memory=self.cfg.pin_memory,

@@ -444,3 +444,27 @@ def test_compact_augmentation_matches_the_float_path(tmp_path):
         assert f["key"] == c["key"]
         c = L.to_float_batch(c)
         assert (f["images"] - c["images"]).abs().max() <= 0.5 / 255 + 1e-6  # same jitter, rounded to uint8
+
+
+def test_workers_do_not_deadlock_after_the_parent_used_opencv_threads(synthetic_shards):
+    """Regression: forked workers that reconfigure OpenCV's thread pool hang (pthread_cond_destroy)
+    once the parent has run a parallel OpenCV call.  Run in a subprocess so a hang is a timeout."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(f"""
+        import cv2, numpy as np
+        img = np.random.default_rng(0).random((1500, 1500), dtype=np.float32)
+        mx, my = np.meshgrid(np.arange(1500, dtype=np.float32) * 0.7, np.arange(1500, dtype=np.float32) * 0.7)
+        for _ in range(3):  # start OpenCV's pool in the parent (parallel_for_ in remap/resize)
+            cv2.remap(img, mx, my, cv2.INTER_LINEAR)
+            cv2.resize(img, (3000, 3000))
+        from pipeline import loader as L
+        ld = L.build_loader(L.LoaderConfig(shards={str(synthetic_shards)!r}, num_workers=2, train=False))
+        n = sum(len(b["key"]) for b in ld)
+        print("samples", n)
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "samples 6" in r.stdout
