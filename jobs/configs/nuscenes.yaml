@@ -1,0 +1,29 @@
+# nuScenes, the paper's recipe (Semi-SMD §IV): Adam, lr 1e-4, 100 epochs, 5
+# warm-up epochs then per-step cosine decay, one sample (12 images) per GPU,
+# D_max 80 m.  Shards: python jobs/build_shards.py nuscenes ... --out shards/nuscenes/<split>
+job: nuscenes
+data:
+  dataset: nuscenes
+  shards: shards/nuscenes
+  train_split: train
+  val_split: val
+  batch_size: 1
+  num_workers: 4
+  augment: true
+model:
+  min_depth: 0.1
+  max_depth: 80.0
+  sam_encoder: mobilesam
+optim:
+  name: adam
+  lr: 1.0e-4
+schedule:
+  warmup_epochs: 5
+train:
+  epochs: 100
+  mixed_precision: auto
+eval:
+  every_steps: 5000
+checkpoint:
+  every_steps: 2000
+  keep_last: 3

@@ -1,0 +1,217 @@
+"""Checkpoints: ``accelerator.save_state`` on all ranks, atomically published, last K kept.
+
+Layout of ``<run>/checkpoints/``::
+
+    step-00000100/            a published checkpoint
+        model.safetensors, optimizer.bin, random_states_<rank>.pkl, ...   (accelerate / DeepSpeed)
+        train_state.json      step, epoch, samples seen, RNG per rank, MLflow run id, world size
+        config.yaml           the TrainConfig of the run that wrote it
+        COMPLETE              written last; a folder without it is never loaded
+    .tmp-step-00000200/       being written (or left by a killed run: ignored, removed on the next save)
+
+Protocol (every rank calls ``save``; the same collectives on every rank):
+all ranks ``save_state`` into the temp folder -> gather every rank's RNG state on
+rank 0 -> barrier -> rank 0 writes ``train_state.json`` and ``config.yaml``,
+renames the temp folder to ``step-XXXXXXXX`` and writes ``COMPLETE`` last ->
+rank 0 prunes to the last ``keep_last`` -> barrier.  A shared filesystem across
+nodes is assumed (as accelerate's own ``save_state`` does for the weights).
+"""
+from __future__ import annotations
+
+import base64
+import json
+import os
+import random
+import re
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+COMPLETE = "COMPLETE"
+TRAIN_STATE = "train_state.json"
+CONFIG = "config.yaml"
+_STEP_RE = re.compile(r"^step-(\d{8})$")
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+def write_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` via a temp file in the same folder, fsync, os.replace."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# ----------------------------------------------------------------------------- RNG states as JSON
+
+
+def _b64(t: torch.Tensor) -> str:
+    return base64.b64encode(t.cpu().numpy().tobytes()).decode("ascii")
+
+
+def _unb64(s: str) -> torch.Tensor:
+    return torch.from_numpy(np.frombuffer(base64.b64decode(s), dtype=np.uint8).copy())
+
+
+def capture_rng() -> dict:
+    """This process's python, numpy, torch (and CUDA) RNG states, JSON-serialisable."""
+    py = random.getstate()
+    npst = np.random.get_state()
+    state = {
+        "python": [py[0], list(py[1]), py[2]],
+        "numpy": [npst[0], npst[1].tolist(), int(npst[2]), int(npst[3]), float(npst[4])],
+        "torch": _b64(torch.get_rng_state()),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = [_b64(s) for s in torch.cuda.get_rng_state_all()]
+    return state
+
+
+def restore_rng(state: dict) -> None:
+    """Inverse of ``capture_rng``."""
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    n = state["numpy"]
+    np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
+    torch.set_rng_state(_unb64(state["torch"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([_unb64(s) for s in state["cuda"]])
+
+
+# ----------------------------------------------------------------------------- the manager
+
+
+def checkpoint_name(step: int) -> str:
+    return f"step-{step:08d}"
+
+
+def is_complete(path: str | os.PathLike) -> bool:
+    path = Path(path)
+    return (path / COMPLETE).is_file() and (path / TRAIN_STATE).is_file()
+
+
+def list_complete(root: str | os.PathLike) -> list[Path]:
+    """Published checkpoints under ``root``, oldest first (by step)."""
+    root = Path(root)
+    if not root.is_dir():
+        return []
+    found = []
+    for p in root.iterdir():
+        m = _STEP_RE.match(p.name)
+        if m and p.is_dir() and is_complete(p):
+            found.append((int(m.group(1)), p))
+    return [p for _, p in sorted(found)]
+
+
+def latest_complete(root: str | os.PathLike) -> Path | None:
+    done = list_complete(root)
+    return done[-1] if done else None
+
+
+def read_train_state(path: str | os.PathLike) -> dict:
+    path = Path(path)
+    if not is_complete(path):
+        raise CheckpointError(f"checkpoint {str(path)!r} is not complete (no {COMPLETE} marker or {TRAIN_STATE}); "
+                              "it was written by a run that was interrupted while saving")
+    try:
+        return json.loads((path / TRAIN_STATE).read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{str(path / TRAIN_STATE)!r} is not valid JSON: {e}") from None
+
+
+def resolve_resume(resume: str, checkpoints_dir: str | os.PathLike) -> Path | None:
+    """``""`` -> None; ``"auto"`` -> the newest complete checkpoint in ``checkpoints_dir`` or None;
+    a path -> that checkpoint (must be complete)."""
+    if resume == "":
+        return None
+    if resume == "auto":
+        return latest_complete(checkpoints_dir)
+    path = Path(resume)
+    if not path.is_dir():
+        raise CheckpointError(f"--resume {resume!r}: no such checkpoint folder")
+    if not is_complete(path):
+        raise CheckpointError(f"--resume {resume!r}: checkpoint is incomplete (missing {COMPLETE} or {TRAIN_STATE}); "
+                              f"use an earlier one from {str(path.parent)!r} or --resume auto")
+    return path
+
+
+class CheckpointManager:
+    """Saves and loads training state through an ``accelerate.Accelerator``.
+
+    Every method that touches the accelerator must be called on all ranks.
+    """
+
+    def __init__(self, root: str | os.PathLike, accelerator, keep_last: int = 3):
+        if keep_last < 1:
+            raise ValueError(f"CheckpointManager: keep_last must be >= 1, got {keep_last}")
+        self.root = Path(root)
+        self.accelerator = accelerator
+        self.keep_last = keep_last
+
+    def save(self, step: int, train_state: dict[str, Any], config_yaml: str) -> Path:
+        """Write checkpoint ``step-<step>``; returns its path.  Collective."""
+        from accelerate.utils import gather_object
+
+        acc = self.accelerator
+        final = self.root / checkpoint_name(step)
+        tmp = self.root / f".tmp-{checkpoint_name(step)}"
+        if acc.is_main_process:
+            self.root.mkdir(parents=True, exist_ok=True)
+            if tmp.exists():
+                shutil.rmtree(tmp)
+            tmp.mkdir()
+        acc.wait_for_everyone()
+        acc.save_state(str(tmp))
+        # gather_object concatenates lists: one dict per rank, in rank order.
+        rngs = gather_object([capture_rng()])
+        acc.wait_for_everyone()
+        if acc.is_main_process:
+            state = dict(train_state)
+            state["rng"] = rngs
+            state["world_size"] = acc.num_processes
+            write_atomic(tmp / TRAIN_STATE, json.dumps(state, indent=1))
+            write_atomic(tmp / CONFIG, config_yaml)
+            if final.exists():  # re-saving a step (e.g. the end of a run that just saved it)
+                shutil.rmtree(final)
+            os.replace(tmp, final)
+            write_atomic(final / COMPLETE, f"{step}\n")
+            self._prune()
+        acc.wait_for_everyone()
+        return final
+
+    def _prune(self) -> None:
+        done = list_complete(self.root)
+        for old in done[: max(0, len(done) - self.keep_last)]:
+            shutil.rmtree(old, ignore_errors=True)
+        for p in self.root.iterdir():  # leftovers of runs killed while saving
+            if p.name.startswith(".tmp-step-") and p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+
+    def load(self, path: str | os.PathLike) -> dict:
+        """Restore model/optimizer/scaler (``load_state``) and this rank's RNG; returns the train state.  Collective."""
+        path = Path(path)
+        state = read_train_state(path)
+        ws = state.get("world_size")
+        if ws != self.accelerator.num_processes:
+            raise CheckpointError(
+                f"checkpoint {str(path)!r} was written with world size {ws}, this run has "
+                f"{self.accelerator.num_processes}: the data position and schedule are per world size, "
+                "so resume with the same number of processes")
+        self.accelerator.load_state(str(path))
+        restore_rng(state["rng"][self.accelerator.process_index])
+        return state

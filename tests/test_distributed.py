@@ -1,0 +1,146 @@
+"""Two CPU processes through ``accelerate launch --config_file jobs/configs/accelerate/cpu_2proc.yaml``
+(gloo DDP; TOOLCHAIN.md: ``--cpu --num_processes 2`` would silently start one process).
+
+One run checks: parameters identical across ranks after several steps, ranks saw
+disjoint samples, an odd number of train shards does not hang, validation over an
+odd number of shards (unequal batch counts per rank) counts every sample once, a
+single MLflow run exists in the default sqlite store.  Judged by what the ranks
+wrote: about 4 in 100 two-process runs here abort at interpreter exit after all
+work is done (TOOLCHAIN.md), so the exit code alone is not the verdict.
+"""
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+_SCRIPT = textwrap.dedent(r'''
+    import json, sys
+    from pathlib import Path
+    import torch
+    torch.set_num_threads(1)
+    from pipeline.train import trainer as tr
+    from pipeline.train.config import load_config
+
+    out = Path(sys.argv[1])
+    keys = {}
+
+    class Recording:
+        """The real loader, recording which sample keys this rank's training batches held per epoch."""
+        def __init__(self, inner):
+            self.inner = inner
+        def __len__(self):
+            return len(self.inner)
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+        def set_epoch(self, e):
+            self.inner.set_epoch(e)
+        def __iter__(self):
+            for b in self.inner:
+                keys.setdefault(str(self.inner.epoch), []).extend(b["key"])
+                yield b
+
+    real = tr.build_loader
+    tr.build_loader = lambda cfg, rank=0, world_size=1: Recording(real(cfg, rank, world_size)) if cfg.train \
+        else real(cfg, rank, world_size)
+    cfg = load_config(sys.argv[2], sys.argv[3:])
+    res = tr.run(cfg)
+    import torch.distributed as dist
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    (out / f"rank{rank}.json").write_text(json.dumps({
+        "rank": rank, "world": dist.get_world_size() if dist.is_initialized() else 1,
+        "digest": res.param_digest, "keys": keys, "step": res.step, "status": res.status,
+        "run_id": res.mlflow_run_id, "uri": res.tracking_uri, "eval": res.eval_metrics, "losses": res.losses,
+        "samples_seen": res.samples_seen, "steps_per_epoch": res.steps_per_epoch}))
+''')
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _build(root: Path, split: str, samples: int) -> None:
+    from pipeline.sources.synthetic import SyntheticWorld
+    from pipeline.writer import write_shards
+
+    class Limited(SyntheticWorld):
+        def specs(self):
+            return super().specs()[:samples]
+
+    write_shards(Limited(scenes=3, frames_per_scene=2, height=64, width=96, seed=0, split=split), root / split,
+                 samples_per_shard=1, progress=False)
+
+
+def test_two_process_ddp_run(tmp_path):
+    shards = tmp_path / "shards"
+    _build(shards, "train", 5)  # 5 shards of 1 sample: 3 vs 2 shards per rank
+    _build(shards, "val", 3)    # 3 shards: rank 0 evaluates 2 samples, rank 1 one
+    script = tmp_path / "train_2proc.py"
+    script.write_text(_SCRIPT)
+    out = tmp_path / "out"
+    out.mkdir()
+    overrides = [
+        "--run", "ddp", "--runs_dir", str(tmp_path / "runs"),
+        "--data.shards", str(shards), "--data.num_workers", "1", "--data.val_num_workers", "1",
+        "--train.epochs", "2", "--train.log_every", "1", "--train.progress_bar", "false",
+        "--schedule.warmup_epochs", "0.5", "--optim.lr", "1e-4",
+        "--eval.every_steps", "2", "--eval.num_vis", "1",
+        "--checkpoint.every_steps", "2", "--checkpoint.keep_last", "1",
+    ]
+    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI",) and not k.startswith("ACCELERATE_")}
+    env.update(PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
+    cmd = [str(Path(sys.executable).parent / "accelerate"), "launch", "--config_file",
+           str(REPO / "jobs/configs/accelerate/cpu_2proc.yaml"), "--main_process_port", str(_free_port()),
+           str(script), str(out), str(REPO / "jobs/configs/synthetic.yaml"), *overrides]
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    files = [out / f"rank{r}.json" for r in range(2)]
+    if not all(f.is_file() for f in files):
+        pytest.fail(f"ranks did not finish (rc {proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-6000:]}")
+    r0, r1 = (json.loads(f.read_text()) for f in files)
+    assert (r0["world"], r1["world"]) == (2, 2)  # really two processes in one group
+
+    # equal batches per rank despite 3 vs 2 shards: min over ranks = 2 per epoch, 2 epochs
+    assert r0["steps_per_epoch"] == r1["steps_per_epoch"] == 2
+    assert r0["step"] == r1["step"] == 4 and r0["status"] == r1["status"] == "FINISHED"
+    assert r0["samples_seen"] == 8  # global: 4 steps x 1 sample x 2 ranks
+    # same parameters on both ranks after 4 optimizer steps
+    assert r0["digest"] == r1["digest"]
+    # each rank its own samples: disjoint within every epoch, 2 per rank per epoch
+    for epoch in ("0", "1"):
+        k0, k1 = r0["keys"][epoch], r1["keys"][epoch]
+        assert len(k0) == len(k1) == 2 and not set(k0) & set(k1), (epoch, k0, k1)
+    # losses are reduced across ranks before anyone uses them: both ranks report the same values
+    assert r0["losses"] == r1["losses"]
+    # evaluation: every validation sample exactly once across the ranks (2 + 1), same result on both
+    assert r0["eval"]["val/pose/samples"] == 3 and r0["eval"]["val/all/images"] == 18
+    assert r0["eval"] == r1["eval"]
+
+    # one MLflow run, in the default store (sqlite beside the run folder), id known on both ranks
+    assert r0["run_id"] == r1["run_id"] and r0["run_id"]
+    uri = f"sqlite:///{(tmp_path / 'runs' / 'synthetic').resolve()}/mlflow.db"
+    assert r0["uri"] == uri
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=uri)
+    runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+    assert [r.info.run_id for r in runs] == [r0["run_id"]]
+    run = runs[0]
+    assert run.info.status == "FINISHED"
+    assert run.data.params["data.num_workers"] == "1"
+    assert run.data.tags["world_size"] == "2"
+    assert [m.step for m in client.get_metric_history(r0["run_id"], "train/loss")] == [1, 2, 3, 4]
+    assert [m.step for m in client.get_metric_history(r0["run_id"], "val/all/abs_rel")] == [2, 4]
+    # checkpoints: written collectively every 2 steps, only the last kept
+    ckpts = sorted((tmp_path / "runs" / "synthetic" / "ddp" / "checkpoints").iterdir())
+    assert [p.name for p in ckpts] == ["step-00000004"]
+    st = json.loads((ckpts[0] / "train_state.json").read_text())
+    assert st["world_size"] == 2 and len(st["rng"]) == 2 and st["mlflow_run_id"] == r0["run_id"]
+    assert (ckpts[0] / "random_states_1.pkl").is_file()
