@@ -13,7 +13,9 @@ ACCEL = sorted((REPO / "jobs" / "configs" / "accelerate").glob("*.yaml"))
 
 
 def test_defaults_are_the_paper_recipe():
-    cfg = TrainConfig().validate()
+    cfg = TrainConfig()
+    cfg.model.sam_checkpoint = "weights/mobile_sam.pt"  # MobileSAM weights have no default location
+    cfg.validate()
     assert cfg.optim.name == "adam" and cfg.optim.lr == 1e-4
     assert cfg.train.epochs == 100 and cfg.schedule.warmup_epochs == 5
     assert cfg.data.batch_size == 1
@@ -86,7 +88,7 @@ def test_overrides_both_syntaxes_and_types():
     assert cfg.optim.betas == (0.8, 0.9)
     assert cfg.model.focal_ref == 0.45 and cfg.run == "r1" and cfg.data.jitter.p == 0.25
     # integer given to a float field, "1e-4" (YAML 1.1 string) to a float field
-    cfg = load_config(None, {"optim": {"lr": "1e-3", "max_grad_norm": 1}})
+    cfg = load_config(None, {"optim": {"lr": "1e-3", "max_grad_norm": 1}, "model": {"sam_checkpoint": "m.pt"}})
     assert cfg.optim.lr == 1e-3 and cfg.optim.max_grad_norm == 1.0
 
 
@@ -140,3 +142,27 @@ def test_parse_overrides_nesting():
         {"a": {"b": {"c": 1}, "d": "x y"}, "e": [1, 2]}
     with pytest.raises(ConfigError, match="section"):
         from_dict(TrainConfig, {"optim": 3})
+
+
+def test_mobilesam_without_weights_is_refused_by_key():
+    with pytest.raises(ConfigError, match="model.sam_checkpoint"):
+        TrainConfig().validate()
+    # the no-SAM ablation and the tiny stand-in need no SAM weights
+    load_config(REPO / "jobs/configs/nuscenes.yaml", ["--set", "model.sam_checkpoint=null", "--set", "model.use_sam=false"])
+    with pytest.raises(ConfigError, match="model.sam_checkpoint"):
+        load_config(REPO / "jobs/configs/nuscenes.yaml", ["--set", "model.sam_checkpoint=null"])
+
+
+def test_missing_weight_file_fails_before_a_run_folder_exists(tmp_path):
+    from pipeline.train.trainer import run
+
+    cfg = load_config(REPO / "jobs/configs/nuscenes.yaml",
+                      ["--set", f"model.resnet_weights={tmp_path / 'nope.pth'}", "--set", f"runs_dir={tmp_path / 'runs'}",
+                       "--set", f"model.sam_checkpoint={tmp_path / 'missing_sam.pt'}"])
+    with pytest.raises(ConfigError, match=r"model.sam_checkpoint.*missing_sam\.pt"):
+        run(cfg)
+    cfg.model.sam_checkpoint = None
+    cfg.model.use_sam = False
+    with pytest.raises(ConfigError, match=r"model.resnet_weights.*nope\.pth"):
+        run(cfg)
+    assert not (tmp_path / "runs").exists()

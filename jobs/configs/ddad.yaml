@@ -1,7 +1,7 @@
 # DDAD, the paper's recipe: as nuScenes but D_max 200 m.  CAMERA_01 has about
 # twice the focal length of the others; model.focal_ref (fx / W of the
-# reference cameras) turns on the model's focal-length depth scaling (off here,
-# as in the paper, which does not mention it).
+# reference cameras) turns on the model's focal-length depth scaling, so one
+# network predicts metric depth for both kinds of camera.
 job: ddad
 data:
   dataset: ddad
@@ -15,6 +15,13 @@ model:
   min_depth: 0.1
   max_depth: 200.0
   sam_encoder: mobilesam
+  # Local weight files (nothing downloads at run time); see README "Weights".
+  sam_checkpoint: weights/mobile_sam.pt
+  resnet_weights: weights/resnet34-b627a593.pth
+  # fx / W of DDAD's five ordinary cameras (1057-1063 px over 1936 px in the calibration of
+  # ../shared/data/real/ddad_dgp scene_02; crop and resize keep the ratio). CAMERA_01 (fx/W 1.127)
+  # then predicts 2.06x the reference depth, as SurroundDepth scales by focal length.
+  focal_ref: 0.547
 optim:
   name: adam
   lr: 1.0e-4

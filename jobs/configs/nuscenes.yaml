@@ -14,6 +14,9 @@ model:
   min_depth: 0.1
   max_depth: 80.0
   sam_encoder: mobilesam
+  # Local weight files (nothing downloads at run time); see README "Weights".
+  sam_checkpoint: weights/mobile_sam.pt
+  resnet_weights: weights/resnet34-b627a593.pth
 optim:
   name: adam
   lr: 1.0e-4

@@ -195,6 +195,22 @@ def _validate_trainer_sections(cfg: TrainConfig) -> None:
     _check(cfg.eval.vis_error_max > 0, "eval.vis_error_max", "must be > 0")
     _check(cfg.checkpoint.every_steps >= 0, "checkpoint.every_steps", "must be >= 0")
     _check(cfg.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be >= 1")
+    # Random MobileSAM weights would train the adapter and the semantic loss against noise
+    # while looking like the paper's method: refuse instead of warning.
+    _check(not (cfg.model.use_sam and cfg.model.sam_encoder == "mobilesam" and cfg.model.sam_checkpoint is None),
+           "model.sam_checkpoint", "the 'mobilesam' semantic encoder needs MobileSAM's weights: the path of "
+           "mobile_sam.pt (or model.use_sam=false for the paper's no-SAM ablation)")
+
+
+def check_weight_files(cfg: TrainConfig) -> None:
+    """Raise ConfigError naming the key when a weight file the model will load does not exist.
+
+    Separate from ``validate`` so shipped recipes validate on machines without the weights;
+    the trainer calls it before it creates a run folder or an MLflow run."""
+    for key, path in (("model.sam_checkpoint", cfg.model.sam_checkpoint), ("model.resnet_weights", cfg.model.resnet_weights)):
+        if path is not None and not os.path.isfile(path):
+            raise ConfigError(f"config key {key!r}: file {path!r} does not exist (paths are relative to the "
+                              f"working directory, {os.getcwd()!r})")
 
 
 # ----------------------------------------------------------------------------- dict <-> dataclass

@@ -41,7 +41,7 @@ import torch
 from pipeline.loader import LoaderConfig, build_loader
 from pipeline.schema import CAMERA_RINGS
 from pipeline.train.checkpoint import CheckpointError, CheckpointManager, resolve_resume, write_atomic
-from pipeline.train.config import TrainConfig, flatten, to_yaml
+from pipeline.train.config import ConfigError, TrainConfig, check_weight_files, flatten, to_yaml
 from pipeline.train.evaluate import evaluate, to_device
 from pipeline.train.schedule import build_schedule, set_lr
 from pipeline.train.tracking import Tracker, local_artifact_root, resolve_tracking_uri
@@ -269,6 +269,7 @@ def run(cfg: TrainConfig) -> TrainResult:
     MLflow run FAILED, or KILLED for KeyboardInterrupt/SIGTERM).  Call on every rank."""
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     cfg.validate()
+    check_weight_files(cfg)  # before any run folder or MLflow run exists
     acc = make_accelerator(cfg)
     try:
         with _sigterm_as_exception():
@@ -685,6 +686,9 @@ def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
         return 0
     try:
         result = run(cfg)
+    except ConfigError as e:
+        print(f"config error: {e}", file=sys.stderr)
+        return 2
     except MissingShardsError as e:
         print(f"error: {e}\nbuild them with:\n  {shard_command(e.split, e.path)}", file=sys.stderr)
         return 2
