@@ -52,11 +52,11 @@ def make_synthetic_source(args: argparse.Namespace):
 
 def add_synthetic_command(sub) -> None:
     p = sub.add_parser("synthetic", help="render the embedded synthetic world (DESIGN.md §4)")
-    p.add_argument("--scenes", type=int, default=4)
-    p.add_argument("--frames-per-scene", type=int, default=8)
-    p.add_argument("--height", type=int, default=448)
-    p.add_argument("--width", type=int, default=800)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenes", type=int, default=4, help="independent worlds (default 4)")
+    p.add_argument("--frames-per-scene", type=int, default=8, help="frames driven per scene = frame pairs (default 8)")
+    p.add_argument("--height", type=int, default=448, help="image height in pixels (default 448)")
+    p.add_argument("--width", type=int, default=800, help="image width in pixels (default 800)")
+    p.add_argument("--seed", type=int, default=0, help="world seed: same seed, same bytes (default 0)")
     p.add_argument("--split", choices=("train", "val", "test"), default="train",
                    help="splits are disjoint worlds for one seed (default train)")
     add_writer_options(p, default_out=lambda a: REPO_ROOT / "shards" / "synthetic" / a.split)
