@@ -19,7 +19,9 @@ worker process (``FramePairStream``, a torch IterableDataset):
                            are not used); a sample that fails decoding or validation is
                            logged and counted, never fatal
   9. ``collate``           FramePairs -> the batch dict of docs/ARCHITECTURE.md, built
-                           directly in shared memory so the main process receives tensors
+                           directly in shared memory so the main process receives tensors;
+                           a kind (depth/prior/sky/occ) that no sample of the batch has is sent
+                           as ``DeferredZeros`` and made (zeros) by ``StreamingLoader`` instead
  10. ``ColorJitter``       optional photometric augmentation (pipeline/augment.py), images only
 
 Batching happens in the workers (9-10); the main process only forwards
@@ -392,6 +394,58 @@ def _allocate(specs: dict[str, tuple[tuple[int, ...], torch.dtype]], shared: boo
     return out
 
 
+# uint8 v -> float32 v / 255, computed by the same torch division the float batch was always made
+# with (so values are bit-identical to ``x.float() / 255``); used as a 256-entry lookup table.
+_UNIT_LUT = torch.arange(256, dtype=torch.uint8).to(torch.float32).div_(255.0).numpy()
+
+
+def _unit_planes(images: np.ndarray, out: np.ndarray) -> None:
+    """uint8 RGB [G,N,H,W,3] -> float32 [G,N,3,H,W] in [0, 1], written into ``out``.
+
+    Per image: ``cv2.split`` into three contiguous planes, then ``cv2.LUT``
+    through ``_UNIT_LUT`` into each output plane.  Both are SIMD passes with
+    contiguous writes, about 20x faster than torch's strided HWC -> CHW
+    uint8 -> float copy followed by a division pass.
+    """
+    for g in range(images.shape[0]):
+        for n in range(images.shape[1]):
+            for c, plane in enumerate(cv2.split(np.ascontiguousarray(images[g, n]))):
+                dst = out[g, n, c]
+                res = cv2.LUT(plane, _UNIT_LUT, dst=dst)
+                if res.ctypes.data != dst.ctypes.data:  # OpenCV reallocated instead of writing in place
+                    raise RuntimeError(f"cv2.LUT did not write into the batch plane {dst.shape} {dst.dtype}")
+
+
+@dataclass(frozen=True)
+class DeferredZeros:
+    """A batch tensor of zeros that a worker does not build: ``StreamingLoader`` makes it in the main process.
+
+    Used for a kind (depth/prior/sky/occ) that no sample of the batch has.
+    In shared memory every byte costs the worker its allocation (PyTorch
+    reserves the whole segment up front), then the main process its mapping;
+    ``materialize`` instead gives calloc'd pages that cost nothing until read.
+    Never reaches a consumer: ``StreamingLoader.__iter__`` replaces it.
+    """
+
+    shape: tuple[int, ...]
+    dtype: torch.dtype
+
+    def materialize(self, pin: bool) -> torch.Tensor:
+        """The zero tensor ``shape`` ``dtype`` (page-locked when ``pin``, like the rest of a pinned batch)."""
+        if pin:
+            return torch.zeros(self.shape, dtype=self.dtype, pin_memory=True)
+        np_dtype = {torch.float32: np.float32, torch.bool: np.bool_}[self.dtype]
+        return torch.from_numpy(np.zeros(self.shape, dtype=np_dtype))
+
+
+def materialize_deferred(batch: dict, pin: bool) -> dict:
+    """Replace every ``DeferredZeros`` of a worker's batch by its zero tensor, in place; returns ``batch``."""
+    for k, v in batch.items():
+        if isinstance(v, DeferredZeros):
+            batch[k] = v.materialize(pin)
+    return batch
+
+
 def collate(pairs: Sequence[FramePair], shared_memory: bool = False, compact: bool = False) -> dict:
     """Stage 9: FramePairs -> the batch dict of docs/ARCHITECTURE.md.
 
@@ -408,6 +462,11 @@ def collate(pairs: Sequence[FramePair], shared_memory: bool = False, compact: bo
     ``shared_memory=True`` (in workers) builds the tensors in shared memory;
     they are then views of one block (keeping one alive keeps the block).
     """
+    return _collate(pairs, shared_memory, compact, defer_absent=False)
+
+
+def _collate(pairs: Sequence[FramePair], shared_memory: bool, compact: bool, defer_absent: bool) -> dict:
+    """``collate``; with ``defer_absent`` a kind that no pair has is a ``DeferredZeros`` instead of a tensor."""
     if not pairs:
         raise ValueError("collate needs at least one FramePair")
     b = len(pairs)
@@ -422,16 +481,25 @@ def collate(pairs: Sequence[FramePair], shared_memory: bool = False, compact: bo
     image_spec = ((b, G, N, h, w, 3), torch.uint8) if compact else ((b, G, N, 3, h, w), f32)
     specs = {"images": image_spec, "K": ((b, G, N, 3, 3), f32),
              "E": ((b, N, 4, 4), f32), "T_world_ego": ((b, G, 4, 4), f32), "depth_range": ((b, 2), f32)}
+    deferred = {}
     for kind, (shape, dt) in kinds.items():
-        specs[kind] = ((b, *shape), dt)
+        if defer_absent and all(getattr(p, kind) is None for p in pairs):
+            deferred[kind] = DeferredZeros((b, *shape), dt)
+        else:
+            specs[kind] = ((b, *shape), dt)
         specs[f"has_{kind}"] = ((b,), torch.bool)
-    out = _allocate(specs, shared_memory)
+    made = _allocate(specs, shared_memory)
+    order = ["images", "K", "E", "T_world_ego", "depth_range"] + [k for kind in kinds for k in (kind, f"has_{kind}")]
+    out = {k: made[k] if k in made else deferred[k] for k in order}  # the key order collate always had
     images = out["images"]
     for i, p in enumerate(pairs):
         if compact:
             images[i].copy_(torch.from_numpy(p.images))
-        else:  # HWC -> CHW and uint8 -> float in one strided copy
+        elif p.images.dtype == np.uint8:
+            _unit_planes(p.images, images[i].numpy())
+        else:  # not what decode_sample makes: HWC -> CHW and to float in one strided copy, then to [0, 1]
             images[i].copy_(torch.from_numpy(p.images).permute(0, 1, 4, 2, 3))
+            images[i].div_(255.0)
         out["K"][i].copy_(torch.from_numpy(np.asarray(p.K)))
         out["E"][i].copy_(torch.from_numpy(np.asarray(p.E)))
         out["T_world_ego"][i].copy_(torch.from_numpy(np.asarray(p.T_world_ego)))
@@ -441,8 +509,6 @@ def collate(pairs: Sequence[FramePair], shared_memory: bool = False, compact: bo
             if arr is not None:  # absent: stays zero, has_<kind> stays False
                 out[kind][i].copy_(torch.from_numpy(np.ascontiguousarray(arr)).reshape(shape))
                 out[f"has_{kind}"][i] = True
-    if not compact:
-        images.div_(255.0)
     out["key"] = [p.key for p in pairs]
     return out
 
@@ -563,7 +629,8 @@ class FramePairStream(IterableDataset):
 
     @staticmethod
     def _emit(batch, stats, jitter, rng, in_worker, compact) -> dict:
-        out = collate(batch, shared_memory=in_worker, compact=compact)
+        # in a worker, kinds that no sample of the batch has are made by the main process (DeferredZeros)
+        out = _collate(batch, shared_memory=in_worker, compact=compact, defer_absent=in_worker)
         if jitter is not None:
             if compact:
                 _jitter_compact(out["images"], jitter, rng)
@@ -632,7 +699,8 @@ class StreamingLoader:
             if item.get(STATS_ONLY):
                 continue
             yielded += 1
-            yield item
+            # pinned like the rest of the batch when DataLoader pinned it (pin_memory and a GPU present)
+            yield materialize_deferred(item, pin=self.cfg.pin_memory and item["images"].is_pinned())
         if self.cfg.train and yielded != self.plan.n_batches:
             # the quotas make this impossible unless a worker died; a silent short
             # epoch would hang the other ranks in DDP, so fail loudly here instead

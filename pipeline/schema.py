@@ -224,18 +224,47 @@ def _decode_png(raw: dict, key: str, member: str, dtype) -> np.ndarray:
     return arr
 
 
-def decode_image(buf: bytes, key: str, member: str) -> np.ndarray:
-    """JPEG bytes -> uint8 [H,W,3] RGB."""
+def _decode_bgr(buf: bytes, key: str, member: str) -> np.ndarray:
+    """JPEG bytes -> uint8 [H,W,3] BGR (OpenCV's order)."""
     arr = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
     if arr is None:
         raise ShardSchemaError(key, member, "JPEG does not decode")
-    return cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+    return arr
+
+
+def decode_image(buf: bytes, key: str, member: str) -> np.ndarray:
+    """JPEG bytes -> uint8 [H,W,3] RGB."""
+    return cv2.cvtColor(_decode_bgr(buf, key, member), cv2.COLOR_BGR2RGB)
+
+
+def _decode_images(raw: dict, key: str) -> np.ndarray:
+    """The G x N JPEGs -> uint8 [G,N,H,W,3] RGB, each converted straight into its slot (no stack copy)."""
+    images = None
+    shapes = []
+    for g in range(G):
+        for n in range(N):
+            m = image_member(g, n)
+            if m not in raw:
+                raise ShardSchemaError(key, m, "member missing")
+            bgr = _decode_bgr(raw[m], key, m)
+            shapes.append(bgr.shape)
+            if images is None:
+                images = np.empty((G, N, *bgr.shape), np.uint8)
+            if bgr.shape == images.shape[2:]:
+                cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=images[g, n])
+    if len(set(shapes)) != 1:
+        raise ShardSchemaError(key, image_member(0, 0), f"images differ in shape: {sorted(set(shapes))}")
+    return images
 
 
 def decode_sample(raw: dict) -> FramePair:
     """{member: bytes} (as WebDataset yields it, ``__key__`` included) -> validated FramePair.
 
-    Decoding is explicit per member: nothing is ever unpickled.
+    Decoding is explicit per member: nothing is ever unpickled.  Each member is
+    decoded straight into its slot of the sample's arrays (depth and prior
+    scaled to float32 in one pass), and the arrays decoded from PNGs are
+    validated by construction (a uint16 scaled by a positive constant is
+    finite and >= 0), so only the metadata goes through the full ``validate``.
     """
     key = raw.get("__key__", "?")
     if "json" not in raw:
@@ -250,57 +279,54 @@ def decode_sample(raw: dict) -> FramePair:
             raise ShardSchemaError(key, f"json:{field_name}", "field missing")
     if meta["schema_version"] != SCHEMA_VERSION:
         raise ShardSchemaError(key, "json:schema_version", f"{meta['schema_version']} != supported {SCHEMA_VERSION}")
-    images = []
-    for g in range(G):
-        for n in range(N):
-            m = image_member(g, n)
-            if m not in raw:
-                raise ShardSchemaError(key, m, "member missing")
-            images.append(decode_image(raw[m], key, m))
-    shapes = {im.shape for im in images}
-    if len(shapes) != 1:
-        raise ShardSchemaError(key, image_member(0, 0), f"images differ in shape: {sorted(shapes)}")
-    h, w = images[0].shape[:2]
+    images = _decode_images(raw, key)
+    h, w = images.shape[2:4]
     present = set(meta.get("members", []))
 
-    def stack(kind, member_fn, dtype, convert):
+    def planes(kind, member_fn, dtype, out_dtype, convert):
         if kind not in present:
             return None
-        arrs = []
+        out = np.empty((G, N, h, w), out_dtype)
         for g in range(G):
             for n in range(N):
                 a = _decode_png(raw, key, member_fn(g, n), dtype)
                 if a.shape != (h, w):
                     raise ShardSchemaError(key, member_fn(g, n), f"size {a.shape} differs from the image size {(h, w)}")
-                arrs.append(convert(a))
-        return np.stack(arrs).reshape(G, N, h, w)
+                convert(a, out[g, n])
+        return out
 
-    depth = stack("depth", depth_member, np.uint16, lambda a: a.astype(np.float32) / DEPTH_SCALE)
-    prior = stack("prior", prior_member, np.uint16, lambda a: a.astype(np.float32) / PRIOR_SCALE)
-    sky = stack("sky", sky_member, np.uint8, lambda a: a > 127)
+    # float32 arithmetic exactly as ``a.astype(np.float32) / SCALE`` (the uint16 -> float32 cast is exact)
+    depth = planes("depth", depth_member, np.uint16, np.float32,
+                   lambda a, o: np.divide(a, np.float32(DEPTH_SCALE), out=o, dtype=np.float32))
+    prior = planes("prior", prior_member, np.uint16, np.float32,
+                   lambda a, o: np.divide(a, np.float32(PRIOR_SCALE), out=o, dtype=np.float32))
+    sky = planes("sky", sky_member, np.uint8, bool, lambda a, o: np.greater(a, 127, out=o))
     occ = None
     if "occ" in present:
-        occ = np.stack([_decode_png(raw, key, occ_member(n), np.uint8) for n in range(N)])
-        if occ.shape[1:] != (h, w):
-            raise ShardSchemaError(key, occ_member(0), f"size {occ.shape[1:]} differs from the image size {(h, w)}")
-        occ = occ > 127
+        occ = np.empty((N, h, w), bool)
+        for n in range(N):
+            a = _decode_png(raw, key, occ_member(n), np.uint8)
+            if a.shape != (h, w):
+                raise ShardSchemaError(key, occ_member(n), f"size {a.shape} differs from the image size {(h, w)}")
+            np.greater(a, 127, out=occ[n])
     s = FramePair(
         key=key, dataset=meta["dataset"], scene=meta["scene"], timestamps=tuple(meta["timestamps"]),
-        cameras=tuple(meta["cameras"]), images=np.stack(images).reshape(G, N, h, w, 3),
+        cameras=tuple(meta["cameras"]), images=images,
         K=np.asarray(meta["K"], dtype=np.float64), E=np.asarray(meta["E"], dtype=np.float64),
         T_world_ego=np.asarray(meta["T_world_ego"], dtype=np.float64), depth_range=tuple(meta["depth_range"]),
         depth=depth, prior=prior, sky=sky, occ=occ, extra=meta.get("extra", {}),
     )
     if list(meta["image_size"]) != [h, w]:
         raise ShardSchemaError(key, "json:image_size", f"{meta['image_size']} but images are {h}x{w}")
-    validate(s)
+    _validate(s, check_values=False)
     return s
 
 
 # ----------------------------------------------------------------------------- validate
 
 
-def _shape(key: str, member: str, arr, expected: tuple, dtype_kind: str | None = None) -> None:
+def _shape(key: str, member: str, arr, expected: tuple, dtype_kind: str | None = None,
+           check_finite: bool = True) -> None:
     if arr is None:
         raise ShardSchemaError(key, member, "missing")
     arr = np.asarray(arr)
@@ -308,7 +334,7 @@ def _shape(key: str, member: str, arr, expected: tuple, dtype_kind: str | None =
         raise ShardSchemaError(key, member, f"shape {arr.shape}, expected {expected}")
     if dtype_kind and arr.dtype.kind not in dtype_kind:
         raise ShardSchemaError(key, member, f"dtype {arr.dtype}, expected kind {dtype_kind!r}")
-    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+    if check_finite and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
         raise ShardSchemaError(key, member, "contains non-finite values")
 
 
@@ -323,6 +349,13 @@ def _rigid(key: str, member: str, T: np.ndarray) -> None:
 
 def validate(s: FramePair) -> None:
     """Raise ShardSchemaError (naming key and member) unless ``s`` meets the contract."""
+    _validate(s, check_values=True)
+
+
+def _validate(s: FramePair, check_values: bool) -> None:
+    """``validate``; ``check_values=False`` skips the per-pixel scans of depth and prior (finite, >= 0),
+    which only ``decode_sample`` may do: its arrays are uint16 PNG values over a positive scale, so they
+    hold by construction.  Shapes, dtypes and all metadata are checked either way."""
     key = s.key
     if not isinstance(key, str) or not _KEY_RE.match(key):
         raise ShardSchemaError(str(key), "__key__", "key must match [A-Za-z0-9_-]+ (no dots: WebDataset splits keys there)")
@@ -350,11 +383,11 @@ def validate(s: FramePair) -> None:
     if not (0 < lo < hi):
         raise ShardSchemaError(key, "json:depth_range", f"{s.depth_range} is not 0 < min < max")
     if s.depth is not None:
-        _shape(key, depth_member(0, 0), s.depth, (G, N, h, w), "f")
-        if np.any(np.asarray(s.depth) < 0):
+        _shape(key, depth_member(0, 0), s.depth, (G, N, h, w), "f", check_values)
+        if check_values and np.any(np.asarray(s.depth) < 0):
             raise ShardSchemaError(key, depth_member(0, 0), "negative depth")
     if s.prior is not None:
-        _shape(key, prior_member(0, 0), s.prior, (G, N, h, w), "f")
+        _shape(key, prior_member(0, 0), s.prior, (G, N, h, w), "f", check_values)
     if s.sky is not None:
         _shape(key, sky_member(0, 0), s.sky, (G, N, h, w), "b")
     if s.occ is not None:

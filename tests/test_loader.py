@@ -468,3 +468,58 @@ def test_workers_do_not_deadlock_after_the_parent_used_opencv_threads(synthetic_
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "samples 6" in r.stdout
+
+
+def test_float_images_are_bit_identical_to_the_torch_division():
+    """collate's lookup-table path gives exactly torch's uint8 -> float32 / 255, for every byte value."""
+    rng = np.random.default_rng(3)
+    p = make_pair("synthetic-lut-1", rng)
+    p.images.reshape(-1)[:256] = np.arange(256, dtype=np.uint8)  # every value at least once
+    ref = torch.from_numpy(p.images).permute(0, 1, 4, 2, 3).float() / 255
+    for shared in (False, True):
+        out = L.collate([p, p], shared_memory=shared)
+        assert out["images"].dtype == torch.float32 and out["images"].is_contiguous()
+        assert torch.equal(out["images"][0], ref) and torch.equal(out["images"][1], ref)
+    # images that are not uint8 (not what decode_sample makes) take the general path, same values
+    q = FramePair(**{**p.__dict__, "images": p.images.astype(np.float64)})
+    assert torch.equal(L.collate([q])["images"][0], ref)
+    # a non-contiguous uint8 view is read correctly too
+    r = FramePair(**{**p.__dict__, "images": np.ascontiguousarray(p.images[..., ::-1])[..., ::-1]})
+    assert not r.images.flags.c_contiguous
+    assert torch.equal(L.collate([r])["images"][0], ref)
+
+
+@pytest.mark.parametrize("compact", [False, True])
+def test_worker_batches_equal_in_process_collate_with_absent_kinds(tmp_path, compact):
+    """Kinds no sample has are made in the main process (DeferredZeros): the batch is still exactly collate's."""
+    pairs = write_shard_set(tmp_path, [2, 2], prior=False, sky=False, occ=False)
+    cfg = L.LoaderConfig(str(tmp_path), batch_size=2, num_workers=1, train=False, compact=compact)
+    _, batches, keys = run_epoch(cfg, 0, 1, 0)
+    assert sorted(keys) == sorted(pairs) and len(batches) == 2
+    for b in batches:
+        ref = L.collate([decode_sample(encode_sample(pairs[k])) for k in b["key"]], compact=compact)
+        assert [k for k in b if k != "stats"] == list(ref)
+        for k, v in ref.items():
+            if k == "key":
+                assert b[k] == v
+                continue
+            assert isinstance(b[k], torch.Tensor) and b[k].dtype == v.dtype and b[k].shape == v.shape, k
+            assert torch.equal(b[k], v), k
+        assert b["has_prior"].tolist() == [False, False] and b["has_depth"].tolist() == [True, True]
+    # the zero tensors are ordinary, writable and independent per batch
+    batches[0]["prior"].fill_(1)
+    batches[0]["occ"].fill_(1)
+    assert batches[1]["prior"].abs().sum() == 0 and batches[1]["occ"].sum() == 0
+
+
+def test_deferred_zeros_only_for_kinds_no_sample_has():
+    rng = np.random.default_rng(5)
+    with_sky, without = make_pair("synthetic-a-1", rng, prior=False), make_pair("synthetic-a-2", rng, sky=False,
+                                                                                prior=False)
+    out = L._collate([with_sky, without], shared_memory=False, compact=False, defer_absent=True)
+    assert isinstance(out["prior"], L.DeferredZeros) and out["prior"].shape == (2, G, N, 1, H, W)
+    assert isinstance(out["sky"], torch.Tensor)
+    assert torch.equal(out["sky"][0, :, :, 0] > 0.5, torch.from_numpy(with_sky.sky))
+    assert out["sky"][1].abs().sum() == 0 and out["has_sky"].tolist() == [True, False]
+    full = L.materialize_deferred(out, pin=False)
+    assert torch.equal(full["prior"], torch.zeros(2, G, N, 1, H, W))

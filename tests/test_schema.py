@@ -134,3 +134,58 @@ def test_keys_have_no_dots(pair):
     with pytest.raises(ShardSchemaError) as e:
         schema.validate(bad)
     assert e.value.member == "__key__"
+
+
+def test_decoded_arrays_are_the_member_decodes_bit_for_bit(pair):
+    """decode_sample writes each member into its slot: the same values as decoding each member alone."""
+    raw = schema.encode_sample(pair)
+    back = schema.decode_sample(raw)
+    h, w = pair.image_size
+
+    def png(member):
+        return cv2.imdecode(np.frombuffer(raw[member], np.uint8), cv2.IMREAD_UNCHANGED)
+
+    assert back.images.dtype == np.uint8 and back.images.flags.c_contiguous and back.images.shape == (2, 6, h, w, 3)
+    for arr, dt in ((back.depth, np.float32), (back.prior, np.float32), (back.sky, bool), (back.occ, bool)):
+        assert arr.dtype == dt and arr.flags.c_contiguous
+    for g in range(2):
+        for n in range(6):
+            bgr = cv2.imdecode(np.frombuffer(raw[schema.image_member(g, n)], np.uint8), cv2.IMREAD_COLOR)
+            np.testing.assert_array_equal(back.images[g, n], bgr[..., ::-1])
+            d = png(schema.depth_member(g, n))
+            assert np.array_equal(back.depth[g, n].view(np.uint32), (d.astype(np.float32) / 256.0).view(np.uint32))
+            p = png(schema.prior_member(g, n))
+            assert np.array_equal(back.prior[g, n].view(np.uint32), (p.astype(np.float32) / 65535.0).view(np.uint32))
+            np.testing.assert_array_equal(back.sky[g, n], png(schema.sky_member(g, n)) == 255)
+    for n in range(6):
+        np.testing.assert_array_equal(back.occ[n], png(schema.occ_member(n)) == 255)
+
+
+def test_images_of_different_sizes_are_named(pair):
+    raw = schema.encode_sample(pair)
+    h, w = pair.image_size
+    raw[schema.image_member(1, 2)] = cv2.imencode(".jpg", np.zeros((h, w + 8, 3), np.uint8))[1].tobytes()
+    with pytest.raises(ShardSchemaError) as e:
+        schema.decode_sample(raw)
+    assert e.value.member == schema.image_member(0, 0) and "differ in shape" in str(e.value)
+    assert str((h, w + 8, 3)) in str(e.value)
+    raw[schema.image_member(1, 2)] = b"not a jpeg"
+    with pytest.raises(ShardSchemaError) as e:
+        schema.decode_sample(raw)
+    assert e.value.member == schema.image_member(1, 2) and "does not decode" in str(e.value)
+    raw = schema.encode_sample(pair)
+    raw[schema.occ_member(4)] = cv2.imencode(".png", np.zeros((h - 1, w), np.uint8))[1].tobytes()
+    with pytest.raises(ShardSchemaError) as e:
+        schema.decode_sample(raw)
+    assert e.value.member == schema.occ_member(4) and "size" in str(e.value)
+
+
+def test_validate_still_scans_depth_and_prior_values(pair):
+    """decode_sample skips the per-pixel scans (its arrays cannot fail them); validate itself does not."""
+    for kind, value, message in (("depth", -1.0, "negative"), ("depth", np.nan, "non-finite"),
+                                 ("prior", np.inf, "non-finite")):
+        bad = copy.deepcopy(pair)
+        getattr(bad, kind)[1, 3, 2, 5] = value
+        with pytest.raises(ShardSchemaError, match=message) as e:
+            schema.validate(bad)
+        assert e.value.member == getattr(schema, f"{kind}_member")(0, 0)
