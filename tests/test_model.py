@@ -245,7 +245,8 @@ def test_doubled_focal_length_doubles_metric_depth():
     inv = 1 / 1e4 + (1 / 0.01 - 1 / 1e4) * a["disp"][0]
     torch.testing.assert_close(a["depth"][0], 1 / inv)
     # scaled depths saturate at the range limits
-    narrow = SemiSMD(ModelConfig(min_depth=0.5, max_depth=3.0, focal_ref=0.1, num_cameras=2, **SMALL)).eval()
+    narrow = SemiSMD(ModelConfig(min_depth=0.5, max_depth=3.0, init_depth=1.0, focal_ref=0.1, num_cameras=2,
+                                 **SMALL)).eval()
     with torch.no_grad():
         d = narrow(images, K, E)["depth"][0]
     assert d.max() <= 3.0 and (d == 3.0).float().mean() > 0.5  # scale 8: most pixels clamp
@@ -491,3 +492,20 @@ def test_mobilesam_encoder_inside_the_model():
     x = torch.rand(1, 3, H, W, requires_grad=True)
     model.sam_features(x).mean().backward()
     assert x.grad.abs().sum() > 0 and all(p.grad is None for p in model.sam.parameters())
+
+
+def test_untrained_decoder_predicts_init_depth():
+    """init_depth sets the disparity bias so the untrained model starts near typical scene depth;
+    the closed form inverts disp_to_depth."""
+    torch.manual_seed(0)
+    images, K, E = make_batch(1, N=2)
+    for init in (10.0, 35.0):
+        model = SemiSMD(ModelConfig(min_depth=0.1, max_depth=80.0, init_depth=init, num_cameras=2, **SMALL)).eval()
+        for conv in model.depth_decoder.dispconv:  # isolate the bias: the rest is random
+            torch.nn.init.zeros_(conv.weight)
+        with torch.no_grad():
+            depth = model(images, K, E)["depth"]
+        for s in range(4):
+            torch.testing.assert_close(depth[s], torch.full_like(depth[s], init), rtol=1e-4, atol=0)
+    with pytest.raises(ValueError, match="init_depth"):
+        ModelConfig(min_depth=0.1, max_depth=80.0, init_depth=80.0)

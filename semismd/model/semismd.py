@@ -8,6 +8,8 @@ decoder's skips must line up): anything else is refused with ValueError.
 """
 from __future__ import annotations
 
+import math
+
 import os
 from dataclasses import asdict, dataclass, fields
 
@@ -35,6 +37,13 @@ class ModelConfig:
     """D_min, metres: the smallest depth the model can output (> 0)."""
     max_depth: float = 80.0
     """D_max, metres: the largest depth the model can output (80 nuScenes, 200 DDAD)."""
+    init_depth: float | None = 10.0
+    """Depth, metres, that the untrained decoder predicts everywhere (set through the bias
+    of the disparity convs); None keeps Monodepth2's sigmoid 0.5, i.e. about 2·D_min
+    (0.2 m).  With metric LiDAR supervision a start near typical scene depth matters:
+    depth = 1/(a + b·sigmoid(x)) is nearly flat in x at 0.2 m, so the depth loss's
+    gradient there is ~100x smaller than at 10 m (the paper does not say how it
+    initialises)."""
     focal_ref: float | None = None
     """Reference focal length as a fraction of the image width (fx / W), or None for no
     focal handling.  When set, depth = clamp(d_ref · (fx/W) / focal_ref, D_min, D_max) per
@@ -110,6 +119,8 @@ class ModelConfig:
             bad("sam_checkpoint", "only the 'mobilesam' encoder loads a checkpoint")
         if not (self.pose_scale > 0):
             bad("pose_scale", "must be > 0")
+        if self.init_depth is not None and not (self.min_depth < self.init_depth < self.max_depth):
+            bad("init_depth", f"must lie strictly between min_depth and max_depth, got {self.init_depth}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -150,6 +161,11 @@ class SemiSMD(nn.Module):
             self.stst = nn.ModuleList([STST(c, cfg.stst_channels, cfg.stst_height, cfg.stst_width, cfg.stst_heads,
                                             cfg.num_frames, cfg.num_cameras) for c in chans])
         self.depth_decoder = DepthDecoder(chans)
+        if cfg.init_depth is not None:
+            # inverse of disp_to_depth's map at the reference focal length: sigmoid(bias) = s0
+            s0 = (1 / cfg.init_depth - 1 / cfg.max_depth) / (1 / cfg.min_depth - 1 / cfg.max_depth)
+            for conv in self.depth_decoder.dispconv:
+                nn.init.constant_(conv.bias, math.log(s0 / (1 - s0)))
         self.pose = PoseNet(chans, self.depth_decoder.level_feature_channels if cfg.use_depth_in_pose else None,
                             num_frames=cfg.num_frames, pose_channels=cfg.pose_channels, pose_scale=cfg.pose_scale)
 
