@@ -153,10 +153,12 @@ def test_mobilesam_without_weights_is_refused_by_key():
         load_config(REPO / "jobs/configs/nuscenes.yaml", ["--set", "model.sam_checkpoint=null"])
 
 
-def test_missing_weight_file_fails_before_a_run_folder_exists(tmp_path):
+def test_missing_weight_file_fails_before_a_run_folder_exists(tmp_path, synthetic_shards):
     from pipeline.train.trainer import run
 
-    cfg = load_config(REPO / "jobs/configs/nuscenes.yaml",
+    shards = ["--set", f"data.shards={synthetic_shards.parent}", "--set", f"data.train_split={synthetic_shards.name}",
+              "--set", f"data.val_split={synthetic_shards.name}"]  # shards are checked first: give some
+    cfg = load_config(REPO / "jobs/configs/nuscenes.yaml", shards +
                       ["--set", f"model.resnet_weights={tmp_path / 'nope.pth'}", "--set", f"runs_dir={tmp_path / 'runs'}",
                        "--set", f"model.sam_checkpoint={tmp_path / 'missing_sam.pt'}"])
     with pytest.raises(ConfigError, match=r"model.sam_checkpoint.*missing_sam\.pt"):

@@ -269,7 +269,6 @@ def run(cfg: TrainConfig) -> TrainResult:
     MLflow run FAILED, or KILLED for KeyboardInterrupt/SIGTERM).  Call on every rank."""
     os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
     cfg.validate()
-    check_weight_files(cfg)  # before any run folder or MLflow run exists
     acc = make_accelerator(cfg)
     try:
         with _sigterm_as_exception():
@@ -316,6 +315,7 @@ def _run(cfg: TrainConfig, acc) -> TrainResult:
     need_val = cfg.eval.every_steps > 0 or cfg.eval.at_end
     if need_val:
         _check_shards("val", val_dir)
+    check_weight_files(cfg)  # after the shards (whose error prints the builder command), before any write
     train_loader = build_loader(_loader_cfg(cfg, train_dir, True, on_gpu), rank=rank, world_size=world)
     val_loader = build_loader(_loader_cfg(cfg, val_dir, False, on_gpu), rank=rank, world_size=world) if need_val else None
     accum = cfg.train.grad_accum_steps
