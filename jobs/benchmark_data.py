@@ -55,6 +55,7 @@ from torch.utils.data import DataLoader, Dataset
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable as a script from anywhere
 
 from pipeline import loader as L  # noqa: E402
+from pipeline.fileio import write_atomic  # noqa: E402
 from pipeline.schema import (  # noqa: E402
     DEPTH_SCALE, PRIOR_SCALE, G, N, make_key, image_member, depth_member, prior_member, sky_member, occ_member,
 )
@@ -365,11 +366,7 @@ def main(argv=None) -> dict:
     report = run(args)
     print_table(report)
     if args.json:
-        path = Path(args.json)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(report, indent=1) + "\n")
-        os.replace(tmp, path)
+        write_atomic(args.json, json.dumps(report, indent=1) + "\n")
     return report
 
 

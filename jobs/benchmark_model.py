@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 import threading
 import time
 import warnings
@@ -34,6 +33,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
 from semismd.model import ModelConfig, SemiSMD  # noqa: E402
+from pipeline.fileio import write_atomic  # noqa: E402
 
 G, N = 2, 6
 
@@ -173,18 +173,6 @@ def parse_size(s: str) -> tuple[int, int]:
     return h, w
 
 
-def atomic_write_json(path: str, obj: dict) -> None:
-    path = os.path.abspath(path)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def format_table(report: dict) -> str:
     lines = []
     for dev, p in report["params"].items():
@@ -250,7 +238,7 @@ def main(argv: list[str] | None = None) -> dict:
             torch.cuda.empty_cache()
     print(format_table(report))
     if args.json:
-        atomic_write_json(args.json, report)
+        write_atomic(args.json, json.dumps(report, indent=2))
     return report
 
 

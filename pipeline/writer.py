@@ -33,7 +33,6 @@ import multiprocessing as mp
 import os
 import re
 import tarfile
-import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -43,12 +42,12 @@ import webdataset as wds
 from tqdm import tqdm
 
 from pipeline import schema
+from pipeline.fileio import TMP_MARK, write_atomic
 from pipeline.sources.base import ShardSource
 
 MANIFEST_NAME = "manifest.json"
 MANIFEST_VERSION = 1
 SHARD_RE = re.compile(r"^shard-(\d{6})\.tar$")
-_TMP_MARK = ".tmp-"
 
 
 class ManifestError(ValueError):
@@ -78,23 +77,8 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + _TMP_MARK)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a shard set is meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _write_manifest(out_dir: Path, manifest: dict) -> None:
-    _atomic_write_bytes(out_dir / MANIFEST_NAME, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+    write_atomic(out_dir / MANIFEST_NAME, json.dumps(manifest, indent=1, sort_keys=True) + "\n")
 
 
 # ----------------------------------------------------------------------------- manifest
@@ -162,7 +146,7 @@ def _build_shard(source: ShardSource, index: int, specs: list, out_dir: str) -> 
     """Build one shard to a temporary file, then rename it into place.  Returns its manifest entry."""
     out = Path(out_dir)
     name = shard_name(index)
-    tmp = out / f"{name}{_TMP_MARK}{os.getpid()}"
+    tmp = out / f"{name}{TMP_MARK}{os.getpid()}"
     keys: list[str] = []
     members = 0
     try:
@@ -254,7 +238,7 @@ def write_shards(source: ShardSource, out_dir: str | os.PathLike, samples_per_sh
             if p.is_file() and p.stat().st_size == entry.get("bytes", -1) and sha256_file(p) == entry["sha256"]:
                 done[entry["name"]] = entry
     # Tars the manifest does not list (or whose bytes changed) cannot be trusted: they are rebuilt.
-    for stale in out.glob(f"*{_TMP_MARK}*"):  # leftovers of an interrupted run
+    for stale in out.glob(f"*{TMP_MARK}*"):  # leftovers of an interrupted run
         stale.unlink()
 
     def manifest_now() -> dict:

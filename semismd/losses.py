@@ -32,7 +32,7 @@ whatever dtype the model produced (bf16 on GPU).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Callable, Mapping
 
 import torch

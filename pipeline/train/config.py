@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 import types
 import typing
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from typing import Any
 import yaml
 
 from pipeline.augment import ColorJitter
+from pipeline.fileio import write_atomic
 from semismd.losses import LossConfig
 from semismd.model import ModelConfig
 
@@ -358,16 +358,7 @@ def to_yaml(cfg: TrainConfig) -> str:
 
 def save_yaml(cfg: TrainConfig, path: str | os.PathLike) -> None:
     """Write ``cfg`` as YAML atomically (temp file in the same folder, then os.replace)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(to_yaml(cfg))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, to_yaml(cfg))
 
 
 # ----------------------------------------------------------------------------- overrides

@@ -21,6 +21,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pipeline.fileio import write_atomic
+
 MLFLOW_STATUSES = ("FINISHED", "FAILED", "KILLED")
 
 
@@ -198,11 +200,7 @@ def depth_mosaic(images: np.ndarray, pred: np.ndarray, gt: np.ndarray, d_min: fl
 
 def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """RGB uint8 -> PNG, atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     if not ok:
         raise RuntimeError(f"cv2.imencode failed for {str(path)!r}")
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
+    write_atomic(path, buf.tobytes())

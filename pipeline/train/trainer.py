@@ -654,7 +654,7 @@ def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
     """
     import argparse
 
-    from pipeline.train.config import ConfigError, load_config
+    from pipeline.train.config import load_config
 
     p = argparse.ArgumentParser(description=f"Semi-SMD training ({Path(recipe).stem})", allow_abbrev=False,
                                 epilog="Any config key can be overridden: --set optim.lr=2e-4 or --optim.lr 2e-4.")

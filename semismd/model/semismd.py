@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 
-import os
 from dataclasses import asdict, dataclass, fields
 
 import torch
