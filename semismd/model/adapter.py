@@ -29,7 +29,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .sam import SAM_CHANNELS, SAM_GRID, sam_content_grid
+from .sam import SAM_CHANNELS, sam_content_grid
 
 __all__ = ["SemanticAdapter", "resample"]
 
@@ -51,7 +51,8 @@ def resample(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
 class SemanticAdapter(nn.Module):
     """``forward(features, sam_feature, image_hw) -> features``.
 
-    features: list of L tensors [M, C_l, H_l, W_l]; sam_feature [M, 256, 64, 64];
+    features: list of L tensors [M, C_l, H_l, W_l]; sam_feature [M, 256, g, g] (g = 64 for
+    MobileSAM, 8 for the stand-in);
     image_hw: (H, W) of the input images (decides which SAM cells are content).
     Returns the list of adapted features, same shapes.
     """
@@ -68,10 +69,11 @@ class SemanticAdapter(nn.Module):
         if len(features) != len(self.convs):
             raise ValueError(f"SemanticAdapter: expected {len(self.convs)} levels, got {len(features)}")
         M = features[0].shape[0]
-        if sam_feature.shape != (M, self.sam_channels, SAM_GRID, SAM_GRID):
-            raise ValueError(f"SemanticAdapter: sam_feature must be [{M},{self.sam_channels},{SAM_GRID},{SAM_GRID}], "
+        g = sam_feature.shape[-1]
+        if sam_feature.dim() != 4 or sam_feature.shape != (M, self.sam_channels, g, g):
+            raise ValueError(f"SemanticAdapter: sam_feature must be [{M},{self.sam_channels},g,g] (a square grid), "
                              f"got {tuple(sam_feature.shape)}")
-        hg, wg = sam_content_grid(*image_hw)
+        hg, wg = sam_content_grid(*image_hw, grid=g)
         seg = sam_feature[:, :, :hg, :wg]
         out = []
         for f, conv, deconv in zip(features, self.convs, self.deconvs):

@@ -1,10 +1,12 @@
 """Frozen semantic encoders: MobileSAM's TinyViT, and a small random stand-in.
 
-Both share SAM's output contract: ``forward(images [M,3,H,W] in [0,1]) -> [M,256,64,64]``
+Both share SAM's output contract: ``forward(images [M,3,H,W] in [0,1]) -> [M,256,g,g]``
 on the grid of the *padded square*: the image is resized so its longest side fills
 the square, normalised with SAM's pixel mean/std, and zero-padded at the bottom/right
 (MobileSAM's ``ResizeLongestSide`` + ``Sam.preprocess``).  So the image content
-occupies the top-left :func:`sam_content_grid` cells of the 64 x 64 map.
+occupies the top-left :func:`sam_content_grid` cells of the g x g map.  MobileSAM has
+g = 64 (16 px cells of its 1024-px square, 12.5 image px per cell at 800 px wide); the
+stand-in keeps that proportion on a small image (g = 8: at 96 px wide, 12 px per cell).
 
 The encoders are frozen: every parameter has ``requires_grad=False`` and the module
 stays in eval mode when a parent calls ``train()``.  There is deliberately no
@@ -50,13 +52,15 @@ def _resize_longest_side(H: int, W: int, long_side: int) -> tuple[int, int]:
 
 
 class SemanticEncoder(nn.Module):
-    """Base: SAM preprocessing at ``input_size`` px, a frozen backbone, output [M,256,64,64]."""
+    """Base: SAM preprocessing at ``input_size`` px, a frozen backbone, output [M,256,grid,grid]."""
 
     input_size: int
+    grid: int
 
-    def __init__(self, input_size: int):
+    def __init__(self, input_size: int, grid: int):
         super().__init__()
         self.input_size = input_size
+        self.grid = grid
         self.register_buffer("pixel_mean", torch.tensor(SAM_PIXEL_MEAN).view(1, 3, 1, 1) / 255.0, persistent=False)
         self.register_buffer("pixel_std", torch.tensor(SAM_PIXEL_STD).view(1, 3, 1, 1) / 255.0, persistent=False)
 
@@ -85,10 +89,11 @@ class SemanticEncoder(nn.Module):
         raise NotImplementedError
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """images [M,3,H,W] RGB in [0,1] -> semantic features [M,256,64,64]."""
+        """images [M,3,H,W] RGB in [0,1] -> semantic features [M,256,grid,grid]."""
         out = self.backbone(self.preprocess(images))
-        if out.shape[1:] != (SAM_CHANNELS, SAM_GRID, SAM_GRID):
-            raise RuntimeError(f"{type(self).__name__}: produced {tuple(out.shape)}, expected [M,256,64,64]")
+        if out.shape[1:] != (SAM_CHANNELS, self.grid, self.grid):
+            raise RuntimeError(f"{type(self).__name__}: produced {tuple(out.shape)}, expected "
+                               f"[M,{SAM_CHANNELS},{self.grid},{self.grid}]")
         return out
 
 
@@ -101,7 +106,7 @@ class MobileSAMEncoder(SemanticEncoder):
     """
 
     def __init__(self, checkpoint: str | os.PathLike | None):
-        super().__init__(input_size=1024)
+        super().__init__(input_size=1024, grid=SAM_GRID)
         self.encoder = mobilesam_tiny_vit()
         if checkpoint is None:
             warnings.warn("MobileSAMEncoder without sam_checkpoint: random-initialised weights, the semantic "
@@ -134,27 +139,30 @@ class MobileSAMEncoder(SemanticEncoder):
 
 
 class TinySemanticEncoder(SemanticEncoder):
-    """Small random-initialised stand-in with MobileSAM's output contract [M,256,64,64].
+    """Small random-initialised stand-in with MobileSAM's output contract at its proportions.
 
-    Same preprocessing at 128 px instead of 1024 (so the content/padding layout of the
-    64 x 64 grid is the same), then a stride-2 3x3 conv stem (3 -> 32) + GELU, a 1x1 conv
-    to 256 channels and LayerNorm2d, like SAM's neck (~9 k parameters).  For fast tests
-    and the CPU demo; its features carry no semantics.
+    Same preprocessing at 128 px (so the content/padding layout of the grid is the same as
+    MobileSAM's), then 16-px patches as MobileSAM: a stride-16 16x16 conv (3 -> 64) + GELU,
+    a 1x1 conv to 256 channels and LayerNorm2d like SAM's neck: [M,256,8,8], 18 k
+    parameters.  So on a small image each cell covers about as much of the image as a
+    MobileSAM cell does at 800 px (an earlier stand-in gave a 64 x 64 grid, finer than a
+    96-px image itself, and cost more than the whole ResNet).  For fast tests and CPU runs;
+    its features carry no semantics.
     """
 
     def __init__(self, seed: int = 0):
-        super().__init__(input_size=128)
+        super().__init__(input_size=128, grid=8)
         # A fixed seed: the "frozen pretrained" stand-in is the same network in every process.
         g = torch.Generator().manual_seed(seed)
-        self.stem = nn.Conv2d(3, 32, 3, 2, 1)
-        self.proj = nn.Conv2d(32, SAM_CHANNELS, 1)
+        self.patch = nn.Conv2d(3, 64, 16, 16)
+        self.proj = nn.Conv2d(64, SAM_CHANNELS, 1)
         self.norm = LayerNorm2d(SAM_CHANNELS)
         with torch.no_grad():
-            for conv in (self.stem, self.proj):
+            for conv in (self.patch, self.proj):
                 fan_in = conv.weight[0].numel()
                 conv.weight.copy_(torch.randn(conv.weight.shape, generator=g) * math.sqrt(2.0 / fan_in))
                 conv.bias.zero_()
         self.freeze()
 
     def backbone(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm(self.proj(F.gelu(self.stem(x))))
+        return self.norm(self.proj(F.gelu(self.patch(x))))
