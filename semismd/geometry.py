@@ -31,6 +31,7 @@ __all__ = [
     "compose_se3",
     "transform_points",
     "camera_motion_from_ego",
+    "ego_motion_from_camera",
     "pixel_grid",
     "normalize_pixels",
     "backproject",
@@ -184,6 +185,28 @@ def camera_motion_from_ego(T_src_tgt: torch.Tensor, E: torch.Tensor) -> torch.Te
     _check_se3(T_src_tgt, "camera_motion_from_ego T_src_tgt")
     _check_se3(E, "camera_motion_from_ego E")
     return invert_se3(E) @ T_src_tgt[:, None] @ E
+
+
+def ego_motion_from_camera(axisangle_cam: torch.Tensor, translation_cam: torch.Tensor,
+                           E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inverse of :func:`camera_motion_from_ego`, per camera, as vectors.
+
+    axisangle_cam, translation_cam [B, N, 3]: camera n's motion T_srccam_tgtcam (radians,
+    metres, in camera n's frame); E [B, N, 4, 4] = T_ego_cam.  Returns (axisangle [B, N, 3],
+    translation [B, N, 3]) of the ego motion each camera implies, ``E_n · T_n · E_n^-1``:
+    ``w = R_E w_n`` (a rotation vector turns with the frame) and
+    ``t = R_E t_n + (I - R) p_E`` with R = R(w) and p_E the camera's position in the ego frame.
+    """
+    if axisangle_cam.shape != translation_cam.shape or axisangle_cam.shape[-1] != 3:
+        raise ValueError(f"ego_motion_from_camera: axisangle {tuple(axisangle_cam.shape)} and translation "
+                         f"{tuple(translation_cam.shape)} must both be [B, N, 3]")
+    _check_se3(E, "ego_motion_from_camera E")
+    R_E = E[..., :3, :3].to(axisangle_cam.dtype)
+    p_E = E[..., :3, 3].to(axisangle_cam.dtype)
+    w = (R_E @ axisangle_cam[..., None])[..., 0]
+    R = axis_angle_to_matrix(w)
+    t = (R_E @ translation_cam[..., None])[..., 0] + p_E - (R @ p_E[..., None])[..., 0]
+    return w, t
 
 
 def pixel_grid(H: int, W: int, device=None, dtype=torch.float32) -> torch.Tensor:

@@ -126,36 +126,97 @@ def _upsample(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
 
+def reduce_to(x: torch.Tensor, size: tuple[int, int], op: str) -> torch.Tensor:
+    """Level-k version of a full-size map: x [M,C,H,W] -> [M,C,H/f,W/f] for ``size = (H/f, W/f)``.
+
+    op: ``'subsample'`` keeps the top-left pixel of each f x f block (point samples such as
+    LiDAR returns stay exact values); ``'area'`` takes the block mean; ``'all'`` the block
+    minimum (a {0,1} mask stays 1 only where the whole block is usable).
+    """
+    H, W = x.shape[-2:]
+    if (H, W) == tuple(size):
+        return x
+    f = H // size[0]
+    if f < 1 or H != size[0] * f or W != size[1] * f:
+        raise ValueError(f"reduce_to: {H}x{W} is not an integer multiple of {size[0]}x{size[1]}")
+    if op == "subsample":
+        return x[..., ::f, ::f]
+    if op == "area":
+        return F.avg_pool2d(x, f)
+    if op == "all":
+        return -F.max_pool2d(-x, f)
+    raise ValueError(f"reduce_to: op must be subsample, area or all, got {op!r}")
+
+
+def inverse_depth_pyramid(depth: torch.Tensor, levels: int) -> list[torch.Tensor]:
+    """The paper's pyramid of one full-size prediction: depth [M,1,H,W] metres ->
+    ``levels`` maps [M,1,H/2^k,W/2^k], k = 0..levels-1, each the block mean of inverse depth
+    (the quantity the network predicts), returned as depth.  Level 0 is ``depth`` itself."""
+    H, W = depth.shape[-2:]
+    if H % 2 ** (levels - 1) or W % 2 ** (levels - 1):
+        raise ValueError(f"inverse_depth_pyramid: {H}x{W} does not halve {levels - 1} times")
+    inv = 1.0 / _fp32(depth).clamp_min(1e-6)
+    return [depth if k == 0 else 1.0 / F.avg_pool2d(inv, 2 ** k) for k in range(levels)]
+
+
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(sum(x*mask)/max(sum(mask), 1), sum(mask))."""
     count = mask.sum()
     return (x * mask).sum() / count.clamp_min(1.0), count
 
 
-def sparse_depth_loss(depth_preds: list[torch.Tensor], depth_gt: torch.Tensor,
-                      depth_range: torch.Tensor) -> torch.Tensor:
-    """Sparse LiDAR depth loss (DESIGN.md §6), summed over scales.
+DEPTH_LOSS_KINDS = ("l1", "log_l1")
+PYRAMID_MODES = ("upsample", "pyramid")
+
+
+def sparse_depth_loss(depth_preds: list[torch.Tensor], depth_gt: torch.Tensor, depth_range: torch.Tensor,
+                      kind: str = "l1", ignore: torch.Tensor | None = None, mode: str = "upsample") -> torch.Tensor:
+    """Sparse LiDAR depth loss (paper eq. 3, DESIGN.md §6), summed over the predictions.
 
     Args:
-        depth_preds: list over scales of [M,1,h_s,w_s] predicted depth, metres.
+        depth_preds: list of [M,1,h,w] predicted depth, metres.
         depth_gt: [M,1,H,W] LiDAR depth, metres, 0 = none.
         depth_range: [M,2] (D_min, D_max) metres per image.
+        kind: ``'l1'`` (the paper: ``|gt - pred| / D_max``) or ``'log_l1'`` (``|log gt - log pred|``,
+            every metre of range weighted by its relative error; an option).
+        ignore: [M,1,H,W] 1 = not scene (the ego body, self-occlusion mask): no supervision there.
+        mode: ``'upsample'``: each prediction is upsampled to the LiDAR map's size (Monodepth2's
+            heads); ``'pyramid'``: the LiDAR map (and ``ignore``) is reduced to each prediction's
+            size by point subsampling (the paper's pyramid levels, see :func:`reduce_to`).
     Returns:
-        scalar fp32: ``sum_s mean_{D_min < gt < D_max} |gt - up(pred_s)| / D_max``.
-        Zero (with a graph) when no pixel is valid; the caller reports that as skipped.
+        scalar fp32: sum over predictions of the mean error over LiDAR pixels with
+        ``D_min < gt < D_max`` not ignored.  Zero (with a graph) when no pixel is valid; the
+        caller reports that as skipped.
     """
+    if kind not in DEPTH_LOSS_KINDS:
+        raise ValueError(f"sparse_depth_loss: kind must be one of {DEPTH_LOSS_KINDS}, got {kind!r}")
+    if mode not in PYRAMID_MODES:
+        raise ValueError(f"sparse_depth_loss: mode must be one of {PYRAMID_MODES}, got {mode!r}")
     with _no_autocast(depth_gt.device):
-        gt = _fp32(depth_gt)
-        M = gt.shape[0]
+        gt_full = _fp32(depth_gt)
+        M = gt_full.shape[0]
         if depth_range.shape != (M, 2):
             raise ValueError(f"sparse_depth_loss: depth_range must be [M={M}, 2], got {tuple(depth_range.shape)}")
         dmin = depth_range[:, 0].float().reshape(M, 1, 1, 1)
         dmax = depth_range[:, 1].float().reshape(M, 1, 1, 1)
-        valid = ((gt > dmin) & (gt < dmax)).float()
-        total = gt.new_zeros(())
+        keep_full = None if ignore is None else (_fp32(ignore) < 0.5).float()
+        total = gt_full.new_zeros(())
         for pred in depth_preds:
-            p = _upsample(_fp32(pred), gt.shape[-2:])
-            err, _ = _masked_mean((gt - p).abs() / dmax, valid)
+            p = _fp32(pred)
+            if mode == "upsample":
+                p = _upsample(p, gt_full.shape[-2:])
+                gt, keep = gt_full, keep_full
+            else:
+                gt = reduce_to(gt_full, p.shape[-2:], "subsample")
+                keep = None if keep_full is None else reduce_to(keep_full, p.shape[-2:], "subsample")
+            valid = ((gt > dmin) & (gt < dmax)).float()
+            if keep is not None:
+                valid = valid * keep
+            if kind == "l1":
+                e = (gt - p).abs() / dmax
+            else:
+                e = (gt.clamp_min(1e-6).log() - p.clamp_min(1e-6).log()).abs()
+            err, _ = _masked_mean(e, valid)
             total = total + err
         return total
 
@@ -188,66 +249,105 @@ def curvature(x: torch.Tensor, t: int) -> torch.Tensor:
 
 
 def curvature_loss(depth_preds: list[torch.Tensor], prior: torch.Tensor, mask: torch.Tensor,
-                   steps: int = 3) -> torch.Tensor:
-    """Curvature loss against the world-model prior (paper §III-D), summed over scales and t = 1..steps.
+                   steps: int = 3, mode: str = "upsample") -> torch.Tensor:
+    """Curvature loss against the world-model prior (paper §III-D), summed over predictions and t = 1..steps.
 
     Args:
-        depth_preds: list over scales of [M,1,h_s,w_s] predicted depth, metres (> 0).
+        depth_preds: list of [M,1,h,w] predicted depth, metres (> 0).
         prior: [M,1,H,W] relative inverse depth prior (any positive-scale affine map of it).
         mask: [M,1,H,W] 1 = usable pixel (not sky, not ego body).
+        mode: ``'upsample'``: each prediction upsampled to the prior's size (Monodepth2's heads);
+            ``'pyramid'``: prior (block mean) and mask (whole block usable) reduced to each
+            prediction's size (the paper's levels).
     Returns:
         scalar fp32.  Both inverse depths are normalised per image by median and mean
         absolute deviation over the mask, so the loss is invariant to ``prior -> a prior + b``
         (a > 0); mean L1 of the curvatures over pixels whose three taps are all unmasked.
     """
     with _no_autocast(prior.device):
-        pr = _fp32(prior)
-        mk = (_fp32(mask) > 0.5).float()
-        prior_n = normalize_median_mad(pr, mk)
-        total = pr.new_zeros(())
+        if mode not in PYRAMID_MODES:
+            raise ValueError(f"curvature_loss: mode must be one of {PYRAMID_MODES}, got {mode!r}")
+        pr_full = _fp32(prior)
+        mk_full = (_fp32(mask) > 0.5).float()
+        total = pr_full.new_zeros(())
         for pred in depth_preds:
-            inv = 1.0 / _upsample(_fp32(pred), pr.shape[-2:]).clamp_min(1e-6)
+            p = _fp32(pred)
+            if mode == "upsample":
+                p = _upsample(p, pr_full.shape[-2:])
+            pr = reduce_to(pr_full, p.shape[-2:], "area")
+            mk = reduce_to(mk_full, p.shape[-2:], "all")
+            prior_n = normalize_median_mad(pr, mk)
+            inv = 1.0 / p.clamp_min(1e-6)
             inv_n = normalize_median_mad(inv, mk)
+            H, W = mk.shape[-2:]
             for t in range(1, steps + 1):
+                if H <= 2 * t or W <= 2 * t:  # a coarse level of a small image: no room for this step
+                    continue
                 diff = (curvature(inv_n, t) - curvature(prior_n, t)).abs()
-                H, W = mk.shape[-2:]
                 m = mk[..., : H - 2 * t, : W - 2 * t] * mk[..., t : H - t, t : W - t] * mk[..., 2 * t :, 2 * t :]
                 err, _ = _masked_mean(diff, m)
                 total = total + err
         return total
 
 
+def scale_intrinsics(K: torch.Tensor, f: int) -> torch.Tensor:
+    """Intrinsics [..., 3, 3] of an image reduced by the factor f (block mean of f x f pixels).
+
+    With pixel centres at integer coordinates (docs/ARCHITECTURE.md) a full-size pixel u lies
+    at ``(u + 0.5) / f - 0.5`` in the reduced image."""
+    if f == 1:
+        return K
+    S = torch.tensor([[1.0 / f, 0.0, 0.5 / f - 0.5], [0.0, 1.0 / f, 0.5 / f - 0.5], [0.0, 0.0, 1.0]],
+                     dtype=K.dtype, device=K.device)
+    return S @ K
+
+
 def reprojection_loss(tgt_image: torch.Tensor, src_image: torch.Tensor, depth_preds: list[torch.Tensor],
                       K_tgt: torch.Tensor, K_src: torch.Tensor, T_src_tgt: torch.Tensor,
                       tgt_mask: torch.Tensor | None = None, src_mask: torch.Tensor | None = None,
-                      l1_weight: float = 0.2) -> tuple[torch.Tensor, list[dict]]:
-    """Photometric reprojection loss, summed over scales.
+                      l1_weight: float = 0.2, mode: str = "upsample") -> tuple[torch.Tensor, list[dict]]:
+    """Photometric reprojection loss, summed over the predictions.
 
     Args:
         tgt_image, src_image: [M,3,H,W] in [0, 1] (M = cameras x samples).
-        depth_preds: list over scales of [M,1,h_s,w_s] target depth, metres.
+        depth_preds: list of [M,1,h,w] target depth, metres.
         K_tgt, K_src: [M,3,3] at (H, W).  T_src_tgt: [M,4,4] target camera -> source camera.
         tgt_mask, src_mask: [M,1,H,W] 1 = usable (not sky / not ego body) in each image.
         l1_weight: lambda_l1 (0.2 in the paper), weight of the L1 term.
+        mode: ``'upsample'`` (Monodepth2): each prediction upsampled to (H, W), the full-size
+            images compared; ``'pyramid'`` (the paper's levels): at each prediction's size
+            (H/f, W/f) both images are reduced by block means, the masks to blocks usable
+            throughout, the intrinsics scaled (:func:`scale_intrinsics`), and the images compared
+            there, so the coarse levels see motions of f times more pixels (coarse to fine).
     Returns:
-        (scalar fp32, per-scale list of {"warped" [M,3,H,W], "valid" [M,1,H,W]}) where
+        (scalar fp32, list per prediction of {"warped" [M,3,h,w], "valid" [M,1,h,w]}) where
         valid = in view, in front, usable in the target and landing on usable source pixels.
     """
+    if mode not in PYRAMID_MODES:
+        raise ValueError(f"reprojection_loss: mode must be one of {PYRAMID_MODES}, got {mode!r}")
     with _no_autocast(tgt_image.device):
-        tgt = _fp32(tgt_image)
-        src = _fp32(src_image)
-        H, W = tgt.shape[-2:]
-        M = tgt.shape[0]
-        tmask = tgt.new_ones(M, 1, H, W) if tgt_mask is None else (_fp32(tgt_mask) > 0.5).float()
+        tgt_full = _fp32(tgt_image)
+        src_full = _fp32(src_image)
+        H, W = tgt_full.shape[-2:]
+        M = tgt_full.shape[0]
+        tmask_full = tgt_full.new_ones(M, 1, H, W) if tgt_mask is None else (_fp32(tgt_mask) > 0.5).float()
         # Warp the source's "unusable" indicator along with the image; it only gates (thresholded), so
         # its gradient is irrelevant and it is detached.
-        src_bad = None if src_mask is None else (1.0 - (_fp32(src_mask) > 0.5).float())
-        total = tgt.new_zeros(())
+        src_ok_full = None if src_mask is None else (_fp32(src_mask) > 0.5).float()
+        total = tgt_full.new_zeros(())
         per_scale = []
         for pred in depth_preds:
-            d = _upsample(_fp32(pred), (H, W))
+            d = _fp32(pred)
+            if mode == "upsample":
+                d = _upsample(d, (H, W))
+            size = tuple(d.shape[-2:])
+            f = H // size[0]
+            tgt, src = reduce_to(tgt_full, size, "area"), reduce_to(src_full, size, "area")
+            tmask = reduce_to(tmask_full, size, "all")
+            src_bad = None if src_ok_full is None else 1.0 - reduce_to(src_ok_full, size, "all")
+            Kt, Ks = scale_intrinsics(_fp32(K_tgt), f), scale_intrinsics(_fp32(K_src), f)
             stacked = src if src_bad is None else torch.cat([src, src_bad], 1)
-            warped_all, in_view = inverse_warp(stacked, d, _fp32(K_tgt), _fp32(K_src), _fp32(T_src_tgt))
+            warped_all, in_view = inverse_warp(stacked, d, Kt, Ks, _fp32(T_src_tgt))
             warped = warped_all[:, :3]
             valid = in_view * tmask
             if src_bad is not None:
@@ -322,6 +422,7 @@ class LossConfig:
     """Switches and weights of the Semi-SMD loss (defaults: the paper)."""
 
     use_depth: bool = True
+    depth_loss: str = "l1"             # l1 (paper: |gt - pred| / D_max) | log_l1 (option)
     use_curvature: bool = True
     use_reprojection: bool = True
     use_semantic: bool = True
@@ -331,7 +432,7 @@ class LossConfig:
     weight_semantic: float = 3.0       # lambda_4
     balance: bool = True               # False: plain weighted sum (for experiments)
     l1_weight: float = 0.2             # lambda_l1 of the reprojection loss (weight of L1)
-    num_scales: int = 4                # scales 0..num_scales-1 of the depth pyramid used
+    num_scales: int = 4                # pyramid levels k = 0..K (paper: K = 3) or Monodepth2 heads used
     curvature_steps: int = 3           # T in the paper
     semantic_scales: int = 1           # scales warped for the semantic loss (paper: scale 0)
 
@@ -344,6 +445,8 @@ class LossConfig:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0:
                 raise ValueError(f"LossConfig.{name} must be a number >= 0, got {v!r}")
+        if self.depth_loss not in DEPTH_LOSS_KINDS:
+            raise ValueError(f"LossConfig.depth_loss must be one of {DEPTH_LOSS_KINDS}, got {self.depth_loss!r}")
         if not (0.0 <= self.l1_weight <= 1.0):
             raise ValueError(f"LossConfig.l1_weight must be in [0, 1], got {self.l1_weight!r}")
         for name, lo in (("num_scales", 1), ("curvature_steps", 1), ("semantic_scales", 1)):
@@ -372,7 +475,10 @@ class SemiSMDLoss:
 
     ``loss_fn(outputs, batch, sam_encoder=None) -> (total, terms)``:
 
-    * ``outputs["depth"]``: list of >= num_scales tensors [B,G,N,1,h_s,w_s] metres;
+    * ``outputs["depth"]``: list of tensors [B,G,N,1,h_s,w_s] metres: one full-size map (the
+      paper's form: every loss is computed on its pyramid of ``num_scales`` levels, see
+      :func:`inverse_depth_pyramid` and :func:`reduce_to`) or >= num_scales heads at
+      1/2^s (Monodepth2's form: each upsampled to full size);
       ``outputs["T_cam"]`` [B,N,4,4] target camera -> source camera (f0 -> f1).
     * ``batch``: images [B,G,N,3,H,W], K [B,G,N,3,3], depth/prior/sky [B,G,N,1,H,W],
       occ [B,N,1,H,W], has_depth/has_prior/has_sky/has_occ [B] bool, depth_range [B,2].
@@ -406,13 +512,25 @@ class SemiSMDLoss:
         if G != 2:
             raise ValueError(f"SemiSMDLoss: expected G=2 frames (target, source), got {G}")
         preds = list(outputs["depth"])
-        if len(preds) < cfg.num_scales:
-            raise ValueError(f"SemiSMDLoss: outputs['depth'] has {len(preds)} scales, config wants {cfg.num_scales}")
-        preds = preds[: cfg.num_scales]
-        for s, p in enumerate(preds):
+        for s_, p in enumerate(preds):
             if p.dim() != 6 or tuple(p.shape[:4]) != (B, G, N, 1):
-                raise ValueError(f"SemiSMDLoss: outputs['depth'][{s}] must be [B={B},G={G},N={N},1,h,w], "
+                raise ValueError(f"SemiSMDLoss: outputs['depth'][{s_}] must be [B={B},G={G},N={N},1,h,w], "
                                  f"got {tuple(p.shape)}")
+        if len(preds) == 1:
+            # The paper's form: one full-size prediction, the losses on its pyramid of K + 1 levels.
+            if tuple(preds[0].shape[-2:]) != (H, W):
+                raise ValueError(f"SemiSMDLoss: a single depth map must be full size {H}x{W}, "
+                                 f"got {tuple(preds[0].shape[-2:])}")
+            mode = "pyramid"
+            full = preds[0].reshape(B * G * N, 1, H, W)
+            dense = [d.reshape(B, G, N, 1, *d.shape[-2:]) for d in inverse_depth_pyramid(full, cfg.num_scales)]
+            point = [reduce_to(full, d.shape[-2:], "subsample").reshape(B, G, N, 1, *d.shape[-2:]) for d in dense]
+        else:
+            # Monodepth2's form: a head per scale, each upsampled to full resolution by the losses.
+            if len(preds) < cfg.num_scales:
+                raise ValueError(f"SemiSMDLoss: outputs['depth'] has {len(preds)} scales, config wants {cfg.num_scales}")
+            mode = "upsample"
+            dense = point = preds[: cfg.num_scales]
         dev = images.device
 
         def flag(name: str) -> torch.Tensor:
@@ -426,10 +544,12 @@ class SemiSMDLoss:
 
         # usable [B,G,N,1,H,W]: not sky, not ego body
         usable = torch.ones(B, G, N, 1, H, W, device=dev)
+        body = None  # [B,G,N,1,H,W] 1 = ego body
         if "sky" in batch:
             usable = usable * (1.0 - (_fp32(batch["sky"]) > 0.5).float())
         if "occ" in batch:
-            usable = usable * (1.0 - (_fp32(batch["occ"]) > 0.5).float())[:, None]
+            body = (_fp32(batch["occ"]) > 0.5).float()[:, None].expand(B, G, N, 1, H, W)
+            usable = usable * (1.0 - body)
 
         losses: dict[str, torch.Tensor] = {}
         skipped: list[str] = []
@@ -453,9 +573,10 @@ class SemiSMDLoss:
             else:
                 Mb = gt.shape[0] * G * N
                 losses["depth"] = sparse_depth_loss(
-                    [p[sel].reshape(Mb, 1, *p.shape[-2:]) for p in preds],
+                    [p[sel].reshape(Mb, 1, *p.shape[-2:]) for p in point],
                     gt.reshape(Mb, 1, H, W),
-                    dr.float()[:, None].expand(-1, G * N, 2).reshape(Mb, 2))
+                    dr.float()[:, None].expand(-1, G * N, 2).reshape(Mb, 2), kind=cfg.depth_loss,
+                    ignore=None if body is None else body[sel].reshape(Mb, 1, H, W), mode=mode)
 
         if enabled["curvature"]:
             if "prior" not in batch:
@@ -466,9 +587,9 @@ class SemiSMDLoss:
             else:
                 Mb = int(sel.sum()) * G * N
                 losses["curvature"] = curvature_loss(
-                    [p[sel].reshape(Mb, 1, *p.shape[-2:]) for p in preds],
+                    [p[sel].reshape(Mb, 1, *p.shape[-2:]) for p in dense],
                     batch["prior"][sel].reshape(Mb, 1, H, W),
-                    usable[sel].reshape(Mb, 1, H, W), steps=cfg.curvature_steps)
+                    usable[sel].reshape(Mb, 1, H, W), steps=cfg.curvature_steps, mode=mode)
 
         if enabled["reprojection"] or enabled["semantic"]:
             if "T_cam" not in outputs:
@@ -481,12 +602,12 @@ class SemiSMDLoss:
             tgt = images[:, 0].reshape(M, 3, H, W)
             src = images[:, 1].reshape(M, 3, H, W)
             T = outputs["T_cam"].reshape(M, 4, 4)
-            tgt_preds = [p[:, 0].reshape(M, 1, *p.shape[-2:]) for p in preds]
+            tgt_preds = [p[:, 0].reshape(M, 1, *p.shape[-2:]) for p in dense]
             n_warp = cfg.num_scales if enabled["reprojection"] else cfg.semantic_scales
             rep, per_scale = reprojection_loss(
                 tgt, src, tgt_preds[:n_warp], K[:, 0].reshape(M, 3, 3), K[:, 1].reshape(M, 3, 3), T,
                 tgt_mask=usable[:, 0].reshape(M, 1, H, W), src_mask=usable[:, 1].reshape(M, 1, H, W),
-                l1_weight=cfg.l1_weight)
+                l1_weight=cfg.l1_weight, mode=mode)
             if enabled["reprojection"]:
                 losses["reprojection"] = rep
             if enabled["semantic"]:

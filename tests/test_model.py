@@ -67,14 +67,14 @@ def count(model: torch.nn.Module, prefix: str | None = None) -> int:
 
 # --------------------------------------------------------------------------- shapes, inputs
 
-@pytest.mark.parametrize("B", [1, 2])
-def test_output_shapes(B):
+@pytest.mark.parametrize("B,head,scales", [(1, "paper", 1), (2, "paper", 1), (1, "monodepth2", 4)])
+def test_output_shapes(B, head, scales):
     torch.manual_seed(0)
-    model = SemiSMD(ModelConfig(min_depth=0.5, max_depth=60.0, **SMALL))
+    model = SemiSMD(ModelConfig(min_depth=0.5, max_depth=60.0, depth_head=head, **SMALL))
     with torch.no_grad():
         out = model(*make_batch(B))
-    assert len(out["disp"]) == len(out["depth"]) == 4
-    for s in range(4):
+    assert len(out["disp"]) == len(out["depth"]) == scales
+    for s in range(scales):
         shape = (B, 2, 6, 1, H // 2**s, W // 2**s)
         assert out["disp"][s].shape == shape and out["depth"][s].shape == shape
         assert out["disp"][s].dtype == out["depth"][s].dtype == torch.float32
@@ -85,8 +85,8 @@ def test_output_shapes(B):
         torch.testing.assert_close(out["depth"][s], 1 / inv)
     assert out["axisangle"].shape == out["translation"].shape == (B, 3)
     assert out["T_src_tgt"].shape == (B, 4, 4) and out["T_cam"].shape == (B, 6, 4, 4)
-    # pose_scale keeps the initial motion small
-    assert out["translation"].abs().max() < 0.5 and out["axisangle"].abs().max() < 0.5
+    # the near-zero pose head: the untrained net predicts almost no motion (< 10 cm, < 0.1 deg)
+    assert out["translation"].abs().max() < 0.1 and out["axisangle"].abs().max() < 2e-3
 
 
 @pytest.mark.parametrize("h,w", [(64, 100), (72, 96), (48, 64)])
@@ -111,7 +111,8 @@ def test_bad_inputs_are_refused():
 
 @pytest.mark.parametrize("field,value", [("min_depth", 0.0), ("max_depth", 0.05), ("num_layers", 4),
                                          ("stst_heads", 3), ("sam_encoder", "vit_h"), ("focal_ref", -1.0),
-                                         ("pose_scale", 0.0), ("num_frames", 3), ("use_sam", 1)])
+                                         ("pose_translation_scale", 0.0), ("pose_rotation_scale", -1.0),
+                                         ("num_frames", 3), ("use_sam", 1), ("depth_head", "dpt")])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"ModelConfig\\..*{field}"):
         ModelConfig(**{field: value})
@@ -163,7 +164,7 @@ def test_sam_features_pass_gradient_to_the_input_not_the_weights():
     model = SemiSMD(ModelConfig(**SMALL))
     x = torch.rand(2, 3, H, W, requires_grad=True)
     feat = model.sam_features(x)
-    assert feat.shape == (2, 256, 64, 64)
+    assert feat.shape == (2, 256, 8, 8)  # the stand-in keeps MobileSAM's cell size relative to the image
     feat.abs().mean().backward()
     assert x.grad is not None and x.grad.abs().sum() > 0
     assert all(p.grad is None for p in model.sam.parameters())
@@ -236,7 +237,7 @@ def test_doubled_focal_length_doubles_metric_depth():
     K2[:, :, 1, 0, 0] *= 2  # camera 1 in both frames: twice the focal length
     with torch.no_grad():
         a, b = model(images, K, E), model(images, K2, E)
-    for s in range(4):
+    for s in range(len(a["disp"])):
         torch.testing.assert_close(b["disp"][s], a["disp"][s])  # the network saw the same images
         torch.testing.assert_close(b["depth"][s][:, :, 0], a["depth"][s][:, :, 0])
         torch.testing.assert_close(b["depth"][s][:, :, 1], 2 * a["depth"][s][:, :, 1])
@@ -273,36 +274,50 @@ def test_camera_motion_is_inv_E_P_E(trained_step):
     np.testing.assert_allclose(T[0, :3, 3], out["translation"].detach().double().numpy()[0], atol=1e-7)
 
 
-def test_pure_ego_translation_moves_every_camera_by_the_same_world_displacement():
-    """Force the pose net to output a pure translation t; every camera must see the
-    static world shift by the same ego displacement, and its own centre move by t."""
+class _CameraMotionHead(torch.nn.Module):
+    """Stands in for the pose decoder's last conv: every cell of camera n outputs ``out[n]``."""
+
+    def __init__(self, out: np.ndarray):
+        super().__init__()
+        self.out = torch.from_numpy(out).float()  # [N, 6]
+
+    def forward(self, x):
+        BN, _, h, w = x.shape
+        return self.out.repeat(BN // len(self.out), 1)[:, :, None, None].expand(BN, 6, h, w)
+
+
+@pytest.mark.parametrize("yaw_deg,t", [(0.0, (1.2, -0.3, 0.05)), (3.0, (0.9, 0.1, -0.02))])
+def test_each_camera_sees_the_one_ego_motion(yaw_deg, t):
+    """Make every camera report, in its own frame, the motion that ego motion P implies
+    (numpy: inv(E_n) P E_n); the net must turn them back into P (E_n T_n E_n^-1, averaged), and
+    its per-camera motions must move the static world by P seen from every camera."""
     torch.manual_seed(0)
     N = 6
     model = SemiSMD(ModelConfig(**SMALL, use_sam=False, use_stst=False)).eval()
-    t = np.array([1.2, -0.3, 0.05])  # target ego -> source ego
-    last = model.pose.decoder[-1]
-    with torch.no_grad():
-        last.weight.zero_()
-        last.bias.copy_(torch.tensor([0, 0, 0, *t], dtype=torch.float32) / model.cfg.pose_scale)
-        out = model(*make_batch(1, N=N))
-    np.testing.assert_allclose(out["axisangle"][0].numpy(), 0, atol=1e-7)
-    np.testing.assert_allclose(out["translation"][0].numpy(), t, rtol=1e-5)
-    Tc = out["T_cam"][0].double().numpy()
+    P = np.eye(4)
+    P[:3, :3] = _rot("z", math.radians(yaw_deg))
+    P[:3, 3] = t
     E = rig_extrinsics(N)
+    out_cam = np.zeros((N, 6))
+    for n in range(N):
+        Tn = np.linalg.inv(E[n]) @ P @ E[n]
+        angle = math.acos(np.clip((np.trace(Tn[:3, :3]) - 1) / 2, -1, 1))
+        axis = np.array([Tn[2, 1] - Tn[1, 2], Tn[0, 2] - Tn[2, 0], Tn[1, 0] - Tn[0, 1]])
+        aa = axis / (2 * math.sin(angle)) * angle if angle > 1e-9 else np.zeros(3)
+        out_cam[n, :3] = aa / model.cfg.pose_rotation_scale
+        out_cam[n, 3:] = Tn[:3, 3] / model.cfg.pose_translation_scale
+    model.pose.decoder[-1] = _CameraMotionHead(out_cam)
+    with torch.no_grad():
+        out = model(*make_batch(1, N=N))
+    np.testing.assert_allclose(out["T_src_tgt"][0].double().numpy(), P, atol=2e-5)
+    Tc = out["T_cam"][0].double().numpy()
     world = np.random.default_rng(0).uniform(-20, 20, size=(50, 3))  # static points, target ego frame
     world_h = np.c_[world, np.ones(50)].T
     for n in range(N):
-        R_n = E[n, :3, :3]
-        np.testing.assert_allclose(Tc[n, :3, :3], np.eye(3), atol=1e-6)  # no rotation in any camera
-        np.testing.assert_allclose(R_n @ Tc[n, :3, 3], t, atol=1e-5)  # camera-frame shift = ego shift
         p_tgt = np.linalg.inv(E[n]) @ world_h  # the points in target camera n
         p_src = Tc[n] @ p_tgt  # ... in source camera n
-        # seen back in the ego frame: every camera reports the points at T_src_tgt · X = X + t
-        np.testing.assert_allclose((E[n] @ p_src)[:3].T, world + t, atol=1e-4)
-        # the camera centre: source camera n sits where its target counterpart is, moved by -t
-        # in the source ego frame (the ego moved forward, static points moved back by t)
-        c_tgt_in_src_cam = Tc[n] @ np.array([0, 0, 0, 1.0])
-        np.testing.assert_allclose((E[n] @ c_tgt_in_src_cam)[:3], E[n, :3, 3] + t, atol=1e-5)
+        # seen back in the ego frame: every camera reports the points at P · X
+        np.testing.assert_allclose((E[n] @ p_src)[:3], (P @ world_h)[:3], atol=2e-4)
 
 
 # --------------------------------------------------------------------------- ResNet-34
@@ -505,7 +520,7 @@ def test_untrained_decoder_predicts_init_depth():
             torch.nn.init.zeros_(conv.weight)
         with torch.no_grad():
             depth = model(images, K, E)["depth"]
-        for s in range(4):
-            torch.testing.assert_close(depth[s], torch.full_like(depth[s], init), rtol=1e-4, atol=0)
+        for d in depth:
+            torch.testing.assert_close(d, torch.full_like(d, init), rtol=1e-4, atol=0)
     with pytest.raises(ValueError, match="init_depth"):
         ModelConfig(min_depth=0.1, max_depth=80.0, init_depth=80.0)

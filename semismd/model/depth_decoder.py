@@ -1,9 +1,11 @@
-"""Monodepth2-style depth decoder: skips from the 5 levels, sigmoid disparity at 4 scales.
+"""Monodepth2-style depth decoder: skips from the 5 levels, sigmoid disparity heads.
 
 ``forward(features) -> (disps, level_features)``:
 
 * features: 5 tensors [M, C_l, H/2^(l+1), W/2^(l+1)] (C = 64, 64, 128, 256, 512);
-* disps: 4 tensors [M, 1, H/2^s, W/2^s], s = 0..3, sigmoid outputs in (0, 1), float32;
+* disps: ``num_outputs`` tensors [M, 1, H/2^s, W/2^s], s = 0..num_outputs-1, sigmoid
+  outputs in (0, 1), float32.  ``num_outputs=1`` is the paper's form (one full-size map;
+  the losses build their pyramid from it), 4 is Monodepth2's (a head per scale);
 * level_features: 5 decoder features, the l-th at the resolution of encoder level l
   (channels :attr:`DepthDecoder.level_feature_channels` = 32, 64, 128, 256, 256),
   for the depth-enhanced pose network.
@@ -42,8 +44,12 @@ class ConvBlock(nn.Module):
 
 
 class DepthDecoder(nn.Module):
-    def __init__(self, enc_channels: Sequence[int], dec_channels: Sequence[int] = DECODER_CHANNELS):
+    def __init__(self, enc_channels: Sequence[int], dec_channels: Sequence[int] = DECODER_CHANNELS,
+                 num_outputs: int = 1):
         super().__init__()
+        if not 1 <= num_outputs <= NUM_SCALES:
+            raise ValueError(f"DepthDecoder: num_outputs must be in 1..{NUM_SCALES}, got {num_outputs}")
+        self.num_outputs = num_outputs
         if len(enc_channels) != 5 or len(dec_channels) != 5:
             raise ValueError("DepthDecoder: needs 5 encoder and 5 decoder channel counts")
         self.enc_channels = tuple(enc_channels)
@@ -55,7 +61,7 @@ class DepthDecoder(nn.Module):
             self.upconv0.append(ConvBlock(in0, dec_channels[i]))
             in1 = dec_channels[i] + (enc_channels[i - 1] if i > 0 else 0)
             self.upconv1.append(ConvBlock(in1, dec_channels[i]))
-        self.dispconv = nn.ModuleList([nn.Conv2d(dec_channels[s], 1, 3) for s in range(NUM_SCALES)])
+        self.dispconv = nn.ModuleList([nn.Conv2d(dec_channels[s], 1, 3) for s in range(num_outputs)])
 
     @property
     def level_feature_channels(self) -> tuple[int, ...]:
@@ -67,7 +73,7 @@ class DepthDecoder(nn.Module):
         if len(features) != 5:
             raise ValueError(f"DepthDecoder: expected 5 levels, got {len(features)}")
         x = features[4]
-        disps: list[torch.Tensor | None] = [None] * NUM_SCALES
+        disps: list[torch.Tensor | None] = [None] * self.num_outputs
         level_feats: list[torch.Tensor | None] = [None] * 5
         for i in range(4, -1, -1):
             x = self.upconv0[i](x)
@@ -79,7 +85,7 @@ class DepthDecoder(nn.Module):
             x = self.upconv1[i](x)  # H/2^i
             if i > 0:
                 level_feats[i - 1] = x
-            if i < NUM_SCALES:
+            if i < self.num_outputs:
                 # fp32 even under autocast: bf16 keeps 8 bits, i.e. ~0.4 % depth error far away
                 with torch.autocast(device_type=x.device.type, enabled=False):
                     disps[i] = torch.sigmoid(self.dispconv[i](F.pad(x.float(), (1, 1, 1, 1), mode="reflect")))

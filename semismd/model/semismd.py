@@ -26,6 +26,7 @@ from .stst import STST
 __all__ = ["ModelConfig", "SemiSMD"]
 
 _SAM_ENCODERS = ("mobilesam", "tiny")
+_DEPTH_HEADS = ("paper", "monodepth2")
 
 
 @dataclass
@@ -43,6 +44,10 @@ class ModelConfig:
     depth = 1/(a + b·sigmoid(x)) is nearly flat in x at 0.2 m, so the depth loss's
     gradient there is ~100x smaller than at 10 m (the paper does not say how it
     initialises)."""
+    depth_head: str = "paper"
+    """'paper': one full-size inverse-depth map (paper §III-E: the losses are computed on a
+    pyramid made from it); 'monodepth2': a sigmoid head at each of 4 scales, each used at
+    full resolution by the losses (Monodepth2)."""
     focal_ref: float | None = None
     """Reference focal length as a fraction of the image width (fx / W), or None for no
     focal handling.  When set, depth = clamp(d_ref · (fx/W) / focal_ref, D_min, D_max) per
@@ -81,9 +86,15 @@ class ModelConfig:
     warning (timing and shape tests only)."""
     resnet_weights: str | None = None
     """Path of a torchvision resnet34 ImageNet state dict; None: random initialisation."""
-    pose_scale: float = 0.01
-    """Multiplies the pose decoder's 6 outputs (axis-angle rad, translation m), so the
-    initial motion is near identity (Monodepth2 uses 0.01)."""
+    pose_rotation_scale: float = 0.01
+    """Multiplies the pose decoder's 3 rotation outputs (axis-angle, radians).  The decoder's
+    last conv starts at zero, so the untrained net predicts no motion; the scales set how
+    far one optimiser step moves the prediction."""
+    pose_translation_scale: float = 1.0
+    """Multiplies the pose decoder's 3 translation outputs (metres).  Monodepth2 scales
+    both by 0.01, fine for its unit-free depth; for metric depth at 10 Hz (0.5-2 m per
+    frame) 0.01 needs raw outputs of ~100 and the pose net never gets there in a short
+    run (measured: error stuck at the mean motion, issue 9)."""
     pose_channels: int = 64
     """P: channels per level after Convs_d in the pose net."""
 
@@ -112,12 +123,15 @@ class ModelConfig:
         for name in ("use_stst", "use_sam", "use_depth_in_pose"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "must be a bool")
+        if self.depth_head not in _DEPTH_HEADS:
+            bad("depth_head", f"must be one of {_DEPTH_HEADS}")
         if self.sam_encoder not in _SAM_ENCODERS:
             bad("sam_encoder", f"must be one of {_SAM_ENCODERS}")
         if self.sam_checkpoint is not None and self.sam_encoder != "mobilesam":
             bad("sam_checkpoint", "only the 'mobilesam' encoder loads a checkpoint")
-        if not (self.pose_scale > 0):
-            bad("pose_scale", "must be > 0")
+        for name in ("pose_rotation_scale", "pose_translation_scale"):
+            if not (getattr(self, name) > 0):
+                bad(name, "must be > 0")
         if self.init_depth is not None and not (self.min_depth < self.init_depth < self.max_depth):
             bad("init_depth", f"must lie strictly between min_depth and max_depth, got {self.init_depth}")
 
@@ -159,14 +173,15 @@ class SemiSMD(nn.Module):
         if cfg.use_stst:
             self.stst = nn.ModuleList([STST(c, cfg.stst_channels, cfg.stst_height, cfg.stst_width, cfg.stst_heads,
                                             cfg.num_frames, cfg.num_cameras) for c in chans])
-        self.depth_decoder = DepthDecoder(chans)
+        self.depth_decoder = DepthDecoder(chans, num_outputs=1 if cfg.depth_head == "paper" else NUM_SCALES)
         if cfg.init_depth is not None:
             # inverse of disp_to_depth's map at the reference focal length: sigmoid(bias) = s0
             s0 = (1 / cfg.init_depth - 1 / cfg.max_depth) / (1 / cfg.min_depth - 1 / cfg.max_depth)
             for conv in self.depth_decoder.dispconv:
                 nn.init.constant_(conv.bias, math.log(s0 / (1 - s0)))
         self.pose = PoseNet(chans, self.depth_decoder.level_feature_channels if cfg.use_depth_in_pose else None,
-                            num_frames=cfg.num_frames, pose_channels=cfg.pose_channels, pose_scale=cfg.pose_scale)
+                            num_frames=cfg.num_frames, pose_channels=cfg.pose_channels,
+                            rotation_scale=cfg.pose_rotation_scale, translation_scale=cfg.pose_translation_scale)
 
     def sam_features(self, images: torch.Tensor) -> torch.Tensor:
         """images [M,3,H,W] RGB in [0,1] -> frozen semantic features [M,256,64,64].
@@ -200,7 +215,8 @@ class SemiSMD(nn.Module):
     def forward(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> dict:
         """images [B,G,N,3,H,W] in [0,1], K [B,G,N,3,3], E [B,N,4,4] (T_ego_cam) -> dict:
 
-        * ``disp``: 4 x [B,G,N,1,H/2^s,W/2^s] sigmoid disparity, s = 0..3 (float32);
+        * ``disp``: list of [B,G,N,1,H/2^s,W/2^s] sigmoid disparity (float32): one full-size map
+          (s = 0, ``depth_head='paper'``) or s = 0..3 (``'monodepth2'``);
         * ``depth``: same shapes, metric depth in [min_depth, max_depth] metres (float32);
         * ``axisangle``, ``translation``: [B,3] ego motion T_src_tgt (target ego -> source ego);
         * ``T_src_tgt``: [B,4,4]; ``T_cam``: [B,N,4,4] = inv(E) @ T_src_tgt @ E (float32).
@@ -222,12 +238,12 @@ class SemiSMD(nn.Module):
         if cfg.focal_ref is not None:
             focal_scale = (K[..., 0, 0].float() / W / cfg.focal_ref).reshape(M)
         disp_out, depth_out = [], []
-        for s in range(NUM_SCALES):
-            d = disps[s].float()
+        for d in disps:
+            d = d.float()
             depth = disp_to_depth(d, cfg.min_depth, cfg.max_depth, focal_scale)
             disp_out.append(d.reshape(B, G, N, *d.shape[1:]))
             depth_out.append(depth.reshape(B, G, N, *depth.shape[1:]))
-        axisangle, translation = self.pose(feats, dec_feats if cfg.use_depth_in_pose else None, B, N)
+        axisangle, translation = self.pose(feats, dec_feats if cfg.use_depth_in_pose else None, E, (H, W))
         with torch.autocast(device_type=images.device.type, enabled=False):
             axisangle, translation = axisangle.float(), translation.float()
             T_src_tgt = pose_vec_to_mat(axisangle, translation)
