@@ -148,7 +148,8 @@ def test_mobilesam_without_weights_is_refused_by_key():
     with pytest.raises(ConfigError, match="model.sam_checkpoint"):
         TrainConfig().validate()
     # the no-SAM ablation and the tiny stand-in need no SAM weights
-    load_config(REPO / "jobs/configs/nuscenes.yaml", ["--set", "model.sam_checkpoint=null", "--set", "model.use_sam=false"])
+    load_config(REPO / "jobs/configs/nuscenes.yaml", ["--set", "model.sam_checkpoint=null", "--set", "model.use_sam=false",
+                                                      "--set", "loss.use_semantic=false"])
     with pytest.raises(ConfigError, match="model.sam_checkpoint"):
         load_config(REPO / "jobs/configs/nuscenes.yaml", ["--set", "model.sam_checkpoint=null"])
 
@@ -165,6 +166,7 @@ def test_missing_weight_file_fails_before_a_run_folder_exists(tmp_path, syntheti
         run(cfg)
     cfg.model.sam_checkpoint = None
     cfg.model.use_sam = False
+    cfg.loss.use_semantic = False
     with pytest.raises(ConfigError, match=r"model.resnet_weights.*nope\.pth"):
         run(cfg)
     assert not (tmp_path / "runs").exists()

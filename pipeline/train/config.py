@@ -141,6 +141,7 @@ class TrainConfig:
     job: str = "nuscenes"
     run: str = ""  # "" = a UTC timestamp chosen on rank 0
     runs_dir: str = "runs"
+    ablation: str = ""  # "" or a named ablation in jobs/configs/ablations/ (the paper's Tables III/IV)
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -153,6 +154,7 @@ class TrainConfig:
 
     def validate(self) -> "TrainConfig":
         _validate_trainer_sections(self)
+        _validate_switches(self)
         return self
 
 
@@ -200,6 +202,48 @@ def _validate_trainer_sections(cfg: TrainConfig) -> None:
     _check(not (cfg.model.use_sam and cfg.model.sam_encoder == "mobilesam" and cfg.model.sam_checkpoint is None),
            "model.sam_checkpoint", "the 'mobilesam' semantic encoder needs MobileSAM's weights: the path of "
            "mobile_sam.pt (or model.use_sam=false for the paper's no-SAM ablation)")
+
+
+def _validate_switches(cfg: TrainConfig) -> None:
+    """Refuse switch combinations that cannot run, naming the keys to change (before anything is written)."""
+    m, loss = cfg.model, cfg.loss
+    _check(m.use_sam or not loss.use_semantic, "loss.use_semantic",
+           "the semantic loss runs the frozen SAM encoder, which model.use_sam=false removes: set "
+           "loss.use_semantic=false as well (the paper's no-SAM ablation turns off both; "
+           "--ablation t3-1 / t3-2 do)")
+    if m.depth_head == "monodepth2":
+        _check(loss.num_scales <= 4, "loss.num_scales", f"the monodepth2 depth head has 4 scales, got {loss.num_scales}")
+    else:
+        _check(loss.num_scales <= 6, "loss.num_scales", f"the pyramid of a full-size map halves an image whose sides "
+               f"are multiples of 32 at most 5 times (6 levels), got {loss.num_scales}")
+
+
+ABLATIONS_DIR = Path(__file__).resolve().parents[2] / "jobs" / "configs" / "ablations"
+
+
+def load_ablations(folder: str | os.PathLike = ABLATIONS_DIR) -> dict[str, dict]:
+    """The named ablations, one YAML per name in ``folder``: name -> {"table", "row", "label",
+    "set": nested config overrides}."""
+    folder = Path(folder)
+    out = {}
+    for path in sorted(folder.glob("*.yaml")):
+        try:
+            entry = yaml.safe_load(path.read_text())
+        except yaml.YAMLError as e:
+            raise ConfigError(f"ablation {str(path)!r} is not valid YAML: {e}") from None
+        if not isinstance(entry, dict) or not isinstance(entry.get("set"), dict):
+            raise ConfigError(f"ablation {str(path)!r} needs a mapping 'set' of config keys")
+        out[path.stem] = entry
+    return out
+
+
+def ablation_settings(name: str, folder: str | os.PathLike = ABLATIONS_DIR) -> dict:
+    """The nested config overrides of ablation ``name`` (ConfigError naming the known ones if unknown)."""
+    table = load_ablations(folder)
+    if name not in table:
+        raise ConfigError(f"config key 'ablation': unknown ablation {name!r}; known: {', '.join(table)} "
+                          f"(the YAML files in {folder})")
+    return table[name]["set"]
 
 
 def check_weight_files(cfg: TrainConfig) -> None:
@@ -425,10 +469,11 @@ def parse_overrides(args: list[str]) -> dict:
 
 def load_config(recipe: str | os.PathLike | None = None, overrides: list[str] | dict | None = None,
                 base: dict | None = None) -> TrainConfig:
-    """Defaults <- ``base`` dict <- recipe YAML <- overrides; validated.
+    """Defaults <- ``base`` dict <- recipe YAML <- the named ablation's settings <- overrides; validated.
 
     ``overrides`` is either a list of command-line tokens (``parse_overrides``)
-    or an already nested dict.
+    or an already nested dict.  The ablation is named by the key ``ablation`` (in the
+    recipe or the overrides; ``--ablation NAME`` on the command line).
     """
     tree: dict = dict(base or {})
     if recipe is not None:
@@ -444,9 +489,15 @@ def load_config(recipe: str | os.PathLike | None = None, overrides: list[str] | 
         if not isinstance(loaded, dict):
             raise ConfigError(f"config recipe {str(recipe)!r}: top level must be a mapping")
         tree = _deep_merge(tree, loaded)
+    over = {}
     if overrides:
         over = parse_overrides(list(overrides)) if isinstance(overrides, (list, tuple)) else overrides
-        tree = _deep_merge(tree, over)
+    ablation = over.get("ablation", tree.get("ablation", ""))
+    if ablation:
+        if not isinstance(ablation, str):
+            raise ConfigError(f"config key 'ablation': expected a name, got {ablation!r}")
+        tree = _deep_merge(tree, ablation_settings(ablation))
+    tree = _deep_merge(tree, over)
     try:
         cfg = from_dict(TrainConfig, tree)
     except ConfigError as e:

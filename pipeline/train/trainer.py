@@ -141,7 +141,9 @@ def make_accelerator(cfg: TrainConfig):
         cpu=cpu,
         mixed_precision=_mixed_precision(cfg, cpu),
         gradient_accumulation_steps=cfg.train.grad_accum_steps,
-        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=cfg.train.find_unused_parameters)],
+        # Without a photometric loss nothing trains the pose net: DDP must then be told its parameters go unused.
+        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=cfg.train.find_unused_parameters or not (
+            cfg.loss.use_reprojection or cfg.loss.use_semantic))],
         step_scheduler_with_optimizer=False,
     )
     if acc.distributed_type.value == "DEEPSPEED":

@@ -1,0 +1,6 @@
+# The paper's ablation study, Table III row 4: full (ST + SAM + DM).
+# Launch on top of a dataset recipe: python jobs/train_ddad.py --ablation t3-4 ...  (README: Ablations)
+table: III
+row: 4
+label: full (ST + SAM + DM)
+set: {}

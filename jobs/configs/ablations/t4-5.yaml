@@ -1,0 +1,7 @@
+# The paper's ablation study, Table IV row 5: no L_d (the balance anchor is then 1: not the paper's row 5, see README).
+# Launch on top of a dataset recipe: python jobs/train_ddad.py --ablation t4-5 ...  (README: Ablations)
+table: IV
+row: 5
+label: 'no L_d (the balance anchor is then 1: not the paper''s row 5, see README)'
+set:
+  loss: {use_depth: false}
