@@ -1,7 +1,7 @@
 """The shard sample contract (DESIGN.md §3): one WebDataset sample = one frame pair.
 
 Everything that writes or reads a shard goes through this module: member names,
-encodings, the JSON metadata, and ``validate``.
+encodings, the JSON metadata, the per-member checksums, and ``validate``.
 
 Conventions
 -----------
@@ -13,35 +13,57 @@ Conventions
 * Camera frame: x right, y down, z forward (OpenCV).
 * Depth is metres along the optical axis (z), 0 = no measurement.
 
-Members of sample ``<key>``
----------------------------
+Members of sample ``<key>`` (schema version 2)
+-----------------------------------------------
 ``<key>.json``                 metadata (see ``FramePair.meta_json``)
+``<key>.crc.json``             CRC-32 of every other member of the sample: ``{member: crc}``
 ``<key>.f{g}.{n}.jpg``         RGB uint8, JPEG
-``<key>.f{g}.{n}.depth.png``   sparse LiDAR depth, uint16 PNG, metres x 256
-``<key>.f{g}.{n}.prior.png``   relative inverse depth prior, uint16 PNG, [0, 1] x 65535
-``<key>.f{g}.{n}.sky.png``     sky mask, uint8 PNG, 255 = sky
-``<key>.{n}.occ.png``          self-occlusion mask, uint8 PNG, 255 = ego body (invalid)
+``<key>.f{g}.{n}.depth.zst``   sparse LiDAR depth: zstd of ``uint32[P]`` flat-index deltas then
+                               ``uint16[P]`` values (metres x 256), little-endian (``encode_depth``)
+``<key>.f{g}.{n}.prior.zst``   relative inverse depth prior: zstd of the low bytes then the high
+                               bytes of ``uint16[H*W]`` ([0, 1] x 65535, row-major)
+``<key>.f{g}.{n}.sky.zst``     sky mask: zstd of ``np.packbits`` (row-major, MSB first), 1 = sky
+``<key>.{n}.occ.zst``          self-occlusion mask, the same layout, 1 = ego body (invalid)
 
-All members but the JSON and the images are optional; a member set is
+All members but the JSONs and the images are optional; a member set is
 all-or-nothing per kind (every frame/camera or none).
+
+Why these encodings (measured, README "Data"): schema 1 stored depth, prior
+and masks as PNGs, whose decoding cost more than the JPEGs (a dense 16-bit
+PNG for a LiDAR depth map that is ~1-5% points).  The values are the same
+ones: depth is still metres x 256 in uint16 (1/256 m steps up to 255.99 m),
+the prior still [0, 1] x 65535 in uint16, so decoding a schema-2 member gives
+exactly what the schema-1 PNG gave.  zstd (RFC 8878) is decompressed by any
+zstd library; splitting the prior into byte planes lets it compress the
+smooth high bytes.  The CRC-32s are checked before any member is decoded: a
+flipped byte anywhere in a sample (a JPEG decodes to a *different* image
+without an error) makes it a ``ShardChecksumError``, never silent wrong data.
 """
 from __future__ import annotations
 
 import json
 import math
 import re
+import zlib
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-SCHEMA_VERSION = 1
+try:  # the standard library from Python 3.14 on; the same API as the pinned backport before
+    from compression import zstd
+except ImportError:  # pragma: no cover - depends on the interpreter
+    from backports import zstd
+
+SCHEMA_VERSION = 2
 G = 2
 N = 6
-DEPTH_SCALE = 256.0  # uint16 depth PNG = metres * 256
+DEPTH_SCALE = 256.0  # stored depth = round(metres * 256) in uint16
 DEPTH_MAX_STORABLE = 65535 / DEPTH_SCALE  # 255.99 m
 PRIOR_SCALE = 65535.0
 JPEG_QUALITY = 95
+ZSTD_LEVEL = 3  # zstd's default; decompression speed barely depends on it
+CHECKSUM_MEMBER = "crc.json"
 
 CAMERA_RINGS: dict[str, tuple[str, ...]] = {
     "nuscenes": ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT"),
@@ -62,24 +84,28 @@ class ShardSchemaError(ValueError):
         super().__init__(f"sample {key!r}, member {member!r}: {message}")
 
 
+class ShardChecksumError(ShardSchemaError):
+    """A member's bytes are not the bytes written at build time (storage or transfer corruption)."""
+
+
 def image_member(g: int, n: int) -> str:
     return f"f{g}.{n}.jpg"
 
 
 def depth_member(g: int, n: int) -> str:
-    return f"f{g}.{n}.depth.png"
+    return f"f{g}.{n}.depth.zst"
 
 
 def prior_member(g: int, n: int) -> str:
-    return f"f{g}.{n}.prior.png"
+    return f"f{g}.{n}.prior.zst"
 
 
 def sky_member(g: int, n: int) -> str:
-    return f"f{g}.{n}.sky.png"
+    return f"f{g}.{n}.sky.zst"
 
 
 def occ_member(n: int) -> str:
-    return f"{n}.occ.png"
+    return f"{n}.occ.zst"
 
 
 def make_key(dataset: str, scene: str, timestamp: int | str) -> str:
@@ -174,21 +200,64 @@ def check_ring(E: np.ndarray, key: str = "?", member: str = "json:E") -> None:
 # ----------------------------------------------------------------------------- encode / decode
 
 
-def _png(arr: np.ndarray, key: str, member: str) -> bytes:
-    ok, buf = cv2.imencode(".png", arr)
-    if not ok:
-        raise ShardSchemaError(key, member, "PNG encoding failed")
-    return buf.tobytes()
-
-
 def encode_depth(depth: np.ndarray) -> np.ndarray:
     """metres float [H,W] -> uint16 (metres*256, rounded, 0 = none; beyond 255.99 m -> 0)."""
     d = np.where(np.isfinite(depth) & (depth > 0) & (depth <= DEPTH_MAX_STORABLE), depth, 0.0)
     return np.round(d * DEPTH_SCALE).astype(np.uint16)
 
 
+def encode_prior(prior: np.ndarray) -> np.ndarray:
+    """relative inverse depth float [H,W] in [0, 1] -> uint16 (x 65535, rounded, clipped to [0, 1])."""
+    return np.round(np.clip(prior, 0.0, 1.0) * PRIOR_SCALE).astype(np.uint16)
+
+
+def _zstd(data: bytes) -> bytes:
+    return zstd.compress(data, level=ZSTD_LEVEL)
+
+
+def pack_depth(q: np.ndarray) -> bytes:
+    """uint16 [H,W] (metres x 256, 0 = none) -> the depth member's bytes.
+
+    zstd of ``uint32[P]`` deltas of the row-major flat indices of the P non-zero
+    pixels (the first delta is the first index), then their ``uint16[P]``
+    values, little-endian.  LiDAR hits are a few percent of the pixels, so this
+    is a fraction of a dense map's bytes and scatters back in microseconds.
+    """
+    flat = np.ascontiguousarray(q, dtype=np.uint16).reshape(-1)
+    idx = np.flatnonzero(flat)
+    deltas = np.diff(idx, prepend=0).astype("<u4")
+    return _zstd(deltas.tobytes() + flat[idx].astype("<u2").tobytes())
+
+
+def pack_prior(q: np.ndarray) -> bytes:
+    """uint16 [H,W] ([0, 1] x 65535) -> the prior member's bytes: zstd of the H*W low bytes, then the high bytes."""
+    planes = np.ascontiguousarray(q, dtype="<u2").reshape(-1).view(np.uint8).reshape(-1, 2).T
+    return _zstd(np.ascontiguousarray(planes).tobytes())
+
+
+def pack_mask(mask: np.ndarray) -> bytes:
+    """bool [H,W] -> the mask member's bytes: zstd of ``np.packbits`` (row-major, MSB first)."""
+    return _zstd(np.packbits(np.asarray(mask, dtype=bool).reshape(-1)).tobytes())
+
+
+def member_checksums(members: dict) -> dict[str, int]:
+    """CRC-32 of every member's bytes (``__``-prefixed entries and the checksum member itself excluded)."""
+    return {m: zlib.crc32(b) for m, b in members.items() if not m.startswith("__") and m != CHECKSUM_MEMBER}
+
+
+def add_checksums(members: dict) -> dict:
+    """Add (or replace) the checksum member of an encoded sample, in place; returns ``members``.
+
+    ``encode_sample`` does this last.  Anything that edits an encoded sample on
+    purpose (a test planting a schema error, a migration) must call it again,
+    or the edit is reported as corruption.
+    """
+    members[CHECKSUM_MEMBER] = json.dumps(member_checksums(members), sort_keys=True).encode()
+    return members
+
+
 def encode_sample(s: FramePair) -> dict[str, bytes]:
-    """FramePair -> {member: bytes} with ``__key__``; validates first."""
+    """FramePair -> {member: bytes} with ``__key__``; validates first, adds the checksum member last."""
     validate(s)
     out: dict[str, bytes] = {"__key__": s.key, "json": json.dumps(s.meta_json(), sort_keys=True).encode()}
     for g in range(G):
@@ -199,29 +268,94 @@ def encode_sample(s: FramePair) -> dict[str, bytes]:
                 raise ShardSchemaError(s.key, image_member(g, n), "JPEG encoding failed")
             out[image_member(g, n)] = buf.tobytes()
             if s.depth is not None:
-                out[depth_member(g, n)] = _png(encode_depth(s.depth[g, n]), s.key, depth_member(g, n))
+                out[depth_member(g, n)] = pack_depth(encode_depth(s.depth[g, n]))
             if s.prior is not None:
-                p = np.round(np.clip(s.prior[g, n], 0.0, 1.0) * PRIOR_SCALE).astype(np.uint16)
-                out[prior_member(g, n)] = _png(p, s.key, prior_member(g, n))
+                out[prior_member(g, n)] = pack_prior(encode_prior(s.prior[g, n]))
             if s.sky is not None:
-                out[sky_member(g, n)] = _png(s.sky[g, n].astype(np.uint8) * 255, s.key, sky_member(g, n))
+                out[sky_member(g, n)] = pack_mask(s.sky[g, n])
     if s.occ is not None:
         for n in range(N):
-            out[occ_member(n)] = _png(s.occ[n].astype(np.uint8) * 255, s.key, occ_member(n))
-    return out
+            out[occ_member(n)] = pack_mask(s.occ[n])
+    return add_checksums(out)
 
 
-def _decode_png(raw: dict, key: str, member: str, dtype) -> np.ndarray:
+def verify_checksums(raw: dict) -> set[str]:
+    """Raise ``ShardChecksumError`` (naming key and member) unless every member the checksum member lists
+    has the CRC-32 recorded at build time.  Returns the members it lists."""
+    key = raw.get("__key__", "?")
+    if CHECKSUM_MEMBER not in raw:
+        raise ShardSchemaError(key, CHECKSUM_MEMBER, "member missing")
     try:
-        buf = raw[member]
+        sums = json.loads(raw[CHECKSUM_MEMBER])
+    except (ValueError, UnicodeDecodeError):
+        sums = None
+    if not isinstance(sums, dict) or not all(isinstance(v, int) and not isinstance(v, bool) for v in sums.values()):
+        raise ShardChecksumError(key, CHECKSUM_MEMBER, "not a JSON object of CRC-32 integers: the checksum "
+                                 "member itself is damaged")
+    for member, crc in sums.items():
+        if member not in raw:
+            raise ShardSchemaError(key, member, "member missing")
+        got = zlib.crc32(raw[member])
+        if got != crc:
+            raise ShardChecksumError(key, member, f"CRC-32 {got:08x} is not the {crc:08x} recorded at build time: "
+                                     "the member's bytes are damaged")
+    return set(sums)
+
+
+def _member(raw: dict, key: str, member: str) -> bytes:
+    try:
+        return raw[member]
     except KeyError:
         raise ShardSchemaError(key, member, "member missing") from None
-    arr = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_UNCHANGED)
-    if arr is None:
-        raise ShardSchemaError(key, member, "PNG does not decode")
-    if arr.dtype != dtype or arr.ndim != 2:
-        raise ShardSchemaError(key, member, f"expected single-channel {np.dtype(dtype).name}, got {arr.dtype} {arr.shape}")
-    return arr
+
+
+def _unzstd(raw: dict, key: str, member: str, size: int | None = None) -> bytes:
+    """The decompressed bytes of a zstd member (exactly ``size`` of them when given)."""
+    try:
+        data = zstd.decompress(_member(raw, key, member))
+    except zstd.ZstdError as e:
+        raise ShardSchemaError(key, member, f"not a zstd frame ({e})") from None
+    if size is not None and len(data) != size:
+        raise ShardSchemaError(key, member, f"{len(data)} bytes after decompression, expected {size} "
+                               "(size differs from the image size)")
+    return data
+
+
+def unpack_depth_into(data: bytes, out: np.ndarray, key: str = "?", member: str = "depth") -> None:
+    """Decompressed depth member -> ``out`` float32 [H,W] metres (0 = none), written in place.
+
+    Bit-identical to schema 1's ``png.astype(np.float32) / 256`` (both divide a uint16 by 256 in float32).
+    """
+    h, w = out.shape
+    if len(data) % 6:
+        raise ShardSchemaError(key, member, f"{len(data)} bytes are not whole (uint32 delta, uint16 value) points")
+    p = len(data) // 6
+    deltas = np.frombuffer(data, "<u4", p)
+    values = np.frombuffer(data, "<u2", p, offset=4 * p)
+    idx = np.cumsum(deltas, dtype=np.int64)
+    if p and (idx[-1] >= h * w or (deltas[1:] == 0).any() or not values.all()):
+        raise ShardSchemaError(key, member, f"points are not strictly increasing pixel indices inside the "
+                               f"{h}x{w} image with non-zero values")
+    out.fill(0)
+    out.reshape(-1)[idx] = np.divide(values, np.float32(DEPTH_SCALE), dtype=np.float32)
+
+
+def unpack_prior_into(data: bytes, out: np.ndarray) -> None:
+    """Decompressed prior member (2*H*W bytes) -> ``out`` float32 [H,W] in [0, 1], written in place.
+
+    Bit-identical to schema 1's ``png.astype(np.float32) / 65535``.
+    """
+    h, w = out.shape
+    planes = np.frombuffer(data, np.uint8).reshape(2, h, w)
+    q = cv2.merge([planes[0], planes[1]]).view("<u2")[..., 0]  # interleave low/high bytes: uint16 [H,W]
+    np.divide(q, np.float32(PRIOR_SCALE), out=out, dtype=np.float32)
+
+
+def unpack_mask_into(data: bytes, out: np.ndarray) -> None:
+    """Decompressed mask member (ceil(H*W/8) bytes) -> ``out`` bool [H,W], written in place."""
+    h, w = out.shape
+    bits = np.unpackbits(np.frombuffer(data, np.uint8), count=h * w)
+    np.copyto(out, bits.view(bool).reshape(h, w))
 
 
 def _decode_bgr(buf: bytes, key: str, member: str) -> np.ndarray:
@@ -244,9 +378,7 @@ def _decode_images(raw: dict, key: str) -> np.ndarray:
     for g in range(G):
         for n in range(N):
             m = image_member(g, n)
-            if m not in raw:
-                raise ShardSchemaError(key, m, "member missing")
-            bgr = _decode_bgr(raw[m], key, m)
+            bgr = _decode_bgr(_member(raw, key, m), key, m)
             shapes.append(bgr.shape)
             if images is None:
                 images = np.empty((G, N, *bgr.shape), np.uint8)
@@ -257,58 +389,81 @@ def _decode_images(raw: dict, key: str) -> np.ndarray:
     return images
 
 
+def sample_members(kinds) -> list[str]:
+    """Every member a sample with the optional ``kinds`` (e.g. ["depth", "sky"]) has, the checksum member last."""
+    out = ["json"] + [image_member(g, n) for g in range(G) for n in range(N)]
+    per_frame = {"depth": depth_member, "prior": prior_member, "sky": sky_member}
+    for kind in OPTIONAL_KINDS:
+        if kind not in kinds:
+            continue
+        if kind == "occ":
+            out += [occ_member(n) for n in range(N)]
+        else:
+            out += [per_frame[kind](g, n) for g in range(G) for n in range(N)]
+    return out + [CHECKSUM_MEMBER]
+
+
 def decode_sample(raw: dict) -> FramePair:
     """{member: bytes} (as WebDataset yields it, ``__key__`` included) -> validated FramePair.
 
-    Decoding is explicit per member: nothing is ever unpickled.  Each member is
-    decoded straight into its slot of the sample's arrays (depth and prior
-    scaled to float32 in one pass), and the arrays decoded from PNGs are
-    validated by construction (a uint16 scaled by a positive constant is
-    finite and >= 0), so only the metadata goes through the full ``validate``.
+    First the CRC-32 of every member against the checksum member (a damaged
+    member raises ``ShardChecksumError`` before anything is decoded), then
+    explicit decoding per member: nothing is ever unpickled.  Each member is
+    decoded straight into its slot of the sample's arrays, and the arrays
+    decoded from uint16 members are valid by construction (a uint16 scaled by
+    a positive constant is finite and >= 0), so only the metadata goes through
+    the full ``validate``.
     """
     key = raw.get("__key__", "?")
+    if CHECKSUM_MEMBER not in raw:  # schema 1 had no checksums: say which version it is, if it says
+        try:
+            version = json.loads(raw["json"]).get("schema_version")
+        except Exception:
+            version = None
+        if version is not None and version != SCHEMA_VERSION:
+            raise ShardSchemaError(key, "json:schema_version", f"{version} != supported {SCHEMA_VERSION} "
+                                   "(shards of an older schema must be rebuilt with jobs/build_shards.py)")
+    listed = verify_checksums(raw)
     if "json" not in raw:
         raise ShardSchemaError(key, "json", "member missing")
     try:
         meta = json.loads(raw["json"])
     except (ValueError, UnicodeDecodeError) as e:
         raise ShardSchemaError(key, "json", f"not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise ShardSchemaError(key, "json", "top level must be an object")
+    if "schema_version" in meta and meta["schema_version"] != SCHEMA_VERSION:
+        raise ShardSchemaError(key, "json:schema_version", f"{meta['schema_version']} != supported {SCHEMA_VERSION}")
     for field_name in ("schema_version", "dataset", "scene", "timestamps", "cameras", "image_size", "K", "E",
                        "T_world_ego", "depth_range"):
         if field_name not in meta:
             raise ShardSchemaError(key, f"json:{field_name}", "field missing")
-    if meta["schema_version"] != SCHEMA_VERSION:
-        raise ShardSchemaError(key, "json:schema_version", f"{meta['schema_version']} != supported {SCHEMA_VERSION}")
+    present = set(meta.get("members", []))
+    for m in sample_members(present)[:-1]:  # every member read below must have been checked
+        if m in raw and m not in listed:
+            raise ShardChecksumError(key, m, f"not covered by {CHECKSUM_MEMBER}")
     images = _decode_images(raw, key)
     h, w = images.shape[2:4]
-    present = set(meta.get("members", []))
 
-    def planes(kind, member_fn, dtype, out_dtype, convert):
+    def planes(kind, member_fn, out_dtype, size, unpack):
         if kind not in present:
             return None
         out = np.empty((G, N, h, w), out_dtype)
         for g in range(G):
             for n in range(N):
-                a = _decode_png(raw, key, member_fn(g, n), dtype)
-                if a.shape != (h, w):
-                    raise ShardSchemaError(key, member_fn(g, n), f"size {a.shape} differs from the image size {(h, w)}")
-                convert(a, out[g, n])
+                m = member_fn(g, n)
+                unpack(_unzstd(raw, key, m, size), out[g, n], m)
         return out
 
-    # float32 arithmetic exactly as ``a.astype(np.float32) / SCALE`` (the uint16 -> float32 cast is exact)
-    depth = planes("depth", depth_member, np.uint16, np.float32,
-                   lambda a, o: np.divide(a, np.float32(DEPTH_SCALE), out=o, dtype=np.float32))
-    prior = planes("prior", prior_member, np.uint16, np.float32,
-                   lambda a, o: np.divide(a, np.float32(PRIOR_SCALE), out=o, dtype=np.float32))
-    sky = planes("sky", sky_member, np.uint8, bool, lambda a, o: np.greater(a, 127, out=o))
+    depth = planes("depth", depth_member, np.float32, None, lambda d, o, m: unpack_depth_into(d, o, key, m))
+    prior = planes("prior", prior_member, np.float32, 2 * h * w, lambda d, o, m: unpack_prior_into(d, o))
+    mask_bytes = -(-h * w // 8)
+    sky = planes("sky", sky_member, bool, mask_bytes, lambda d, o, m: unpack_mask_into(d, o))
     occ = None
     if "occ" in present:
         occ = np.empty((N, h, w), bool)
         for n in range(N):
-            a = _decode_png(raw, key, occ_member(n), np.uint8)
-            if a.shape != (h, w):
-                raise ShardSchemaError(key, occ_member(n), f"size {a.shape} differs from the image size {(h, w)}")
-            np.greater(a, 127, out=occ[n])
+            unpack_mask_into(_unzstd(raw, key, occ_member(n), mask_bytes), occ[n])
     s = FramePair(
         key=key, dataset=meta["dataset"], scene=meta["scene"], timestamps=tuple(meta["timestamps"]),
         cameras=tuple(meta["cameras"]), images=images,
