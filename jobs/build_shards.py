@@ -6,7 +6,14 @@
     python jobs/build_shards.py nuscenes --dataroot /data/nuscenes --version v1.0-trainval --split train \\
         --out shards/nuscenes/train [--top-aggressive 300] [--priors --depth-model DIR --sky-model DIR]
     python jobs/build_shards.py ddad --dataroot /data/ddad --split train --out shards/ddad/train [--mask-dir DIR]
-    python jobs/build_shards.py verify shards/synthetic/train
+    python jobs/build_shards.py synthetic --out s3://bucket/shards/synthetic/train ...   # upload to S3
+    python jobs/build_shards.py verify shards/synthetic/train    # or s3://... / https://...
+
+``--out`` is a folder or an S3 prefix (``s3://bucket/prefix``; credentials and
+endpoint from the standard AWS environment variables, ``AWS_ENDPOINT_URL`` for
+an S3-compatible server): each finished shard is uploaded, then the manifest
+that lists it.  Image sizes must be multiples of 32 (the network's stride);
+anything else is refused before anything is written.
 
 Adding a source: write ``add_<name>_command(subparsers)`` that declares its
 options and sets ``make_source`` to a function ``args -> (ShardSource,
@@ -29,13 +36,18 @@ if str(REPO_ROOT) not in sys.path:  # run as a script from a checkout without th
 
 from pipeline.writer import ShardSetMismatchError, ManifestError, verify, write_shards  # noqa: E402
 
+SIZE_MULTIPLE = 32  # the network downsamples by 2^5 (pipeline/train and semismd refuse other sizes)
+
 
 def add_writer_options(p: argparse.ArgumentParser, default_out=None) -> None:
-    """--out, --samples-per-shard, --workers, --no-progress.  ``default_out``: None makes --out required,
-    else a function ``args -> Path`` giving the default (DESIGN.md §2: shards/<dataset>/<split>)."""
+    """--out, --samples-per-shard, --workers, --no-progress, --replace-older-schema.  ``default_out``: None
+    makes --out required, else a function ``args -> Path`` giving the default (DESIGN.md §2:
+    shards/<dataset>/<split>)."""
     p.add_argument("--out", required=default_out is None, default=None,
-                   help="output directory of the shard set" + ("" if default_out is None else
-                                                               " (default shards/<dataset>/<split> in the repository)"))
+                   help="output folder or s3://bucket/prefix of the shard set" + (
+                       "" if default_out is None else " (default shards/<dataset>/<split> in the repository)"))
+    p.add_argument("--replace-older-schema", action="store_true",
+                   help="replace a shard set of an older schema version found at --out (else refused)")
     p.set_defaults(default_out=default_out)
     p.add_argument("--samples-per-shard", type=int, default=16, help="frame pairs per shard (default 16)")
     p.add_argument("--workers", type=int, default=1, help="processes building shards (default 1)")
@@ -181,6 +193,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def check_image_size(args: argparse.Namespace) -> None:
+    """ValueError naming the flags unless --height and --width are positive multiples of SIZE_MULTIPLE."""
+    h, w = getattr(args, "height", None), getattr(args, "width", None)
+    if h is None or w is None:
+        return
+    bad = [f"--{name} {v}" for name, v in (("height", h), ("width", w)) if v < SIZE_MULTIPLE or v % SIZE_MULTIPLE]
+    if bad:
+        def near(v):
+            return max(SIZE_MULTIPLE, round(v / SIZE_MULTIPLE) * SIZE_MULTIPLE)
+
+        raise ValueError(f"{' and '.join(bad)}: image sizes must be positive multiples of {SIZE_MULTIPLE} "
+                         f"(the network's stride; training would fail at its first step), e.g. "
+                         f"--height {near(h)} --width {near(w)}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "verify":
@@ -190,12 +217,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is None:
         args.out = str(args.default_out(args))
     try:
+        check_image_size(args)  # before anything is read or written
         source, build_args = args.make_source(args)
         manifest = write_shards(source, args.out, samples_per_shard=args.samples_per_shard, workers=args.workers,
-                                build_args=build_args, progress=not args.no_progress)
+                                build_args=build_args, progress=not args.no_progress,
+                                replace_older_schema=args.replace_older_schema)
     except (ShardSetMismatchError, ManifestError, ValueError) as e:
         print(f"build_shards {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # object storage or disk failing after retries: not the user's input
+        print(f"build_shards {args.command}: error: {e}", file=sys.stderr)
+        return 1
     print(f"{args.out}: {len(manifest['shards'])} shards, {manifest['total_samples']} samples "
           f"({manifest['source']['name']} {manifest['source']['version']})")
     return 0

@@ -92,10 +92,11 @@ def test_scene02_gives_three_pairs_in_ring_order_and_verifies(shard_set):
 
 
 def test_loader_reads_the_ddad_shards_unchanged(shard_set):
-    from pipeline.loader import LoaderConfig, build_loader
+    from pipeline.loader import LoaderConfig, batch_to_device, build_loader
 
     out, _ = shard_set
-    batches = list(build_loader(LoaderConfig(shards=str(out), batch_size=1, num_workers=0, train=False)))
+    batches = [batch_to_device(b, "cpu")  # as the trainer gets them
+               for b in build_loader(LoaderConfig(shards=str(out), batch_size=1, num_workers=0, train=False))]
     assert len(batches) == 3
     b = batches[0]
     assert tuple(b["images"].shape) == (1, 2, 6, 3, 448, 800)
@@ -230,7 +231,7 @@ def test_missing_image_mid_build_names_the_file_and_keeps_the_written_shards(tmp
     root = copy_tree(tmp_path / "ddad", drop=(missing,))
     out = tmp_path / "out"
     rc = build_shards_main(["ddad", "--dataroot", str(root), "--out", str(out), "--samples-per-shard", "1",
-                            "--height", "56", "--width", "100", "--no-progress"])
+                            "--height", "64", "--width", "96", "--no-progress"])
     assert rc == 2
     assert f"image file missing: {root / missing}" in capsys.readouterr().err
     manifest = read_manifest(out)

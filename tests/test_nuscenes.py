@@ -257,6 +257,20 @@ def test_bad_input_is_refused_naming_the_field(keyframe, tmp_path):
         NuScenesSource(str(make_fixture(tmp_path / "ring", swap_ring=True)), version=VERSION)
 
 
+@pytest.mark.parametrize("missing", ["table", "map"])
+def test_a_missing_devkit_file_is_named(tmp_path, missing):
+    """Issue 13.9: the devkit's own error (FileNotFoundError(2, '...')) does not say which file."""
+    root = make_fixture(tmp_path / missing)
+    if missing == "table":
+        gone = root / VERSION / "calibrated_sensor.json"
+    else:
+        gone = root / json.loads((root / VERSION / "map.json").read_text())[0]["filename"]
+    gone.unlink()
+    with pytest.raises(NuScenesFormatError) as e:
+        NuScenesSource(str(root), version=VERSION, split="train")
+    assert str(gone) in str(e.value)
+
+
 def test_missing_sensor_files_are_named(tmp_path):
     image = next(p for p in (KF / "samples" / "CAM_BACK").iterdir()).relative_to(KF)
     lidar = next(p for p in (KF / "samples" / "LIDAR_TOP").iterdir()).relative_to(KF)
@@ -268,7 +282,7 @@ def test_missing_sensor_files_are_named(tmp_path):
 
 
 def test_writer_verify_and_loader_work_unchanged_on_nuscenes_pairs(with_sweeps, tmp_path):
-    from pipeline.loader import LoaderConfig, build_loader
+    from pipeline.loader import LoaderConfig, batch_to_device, build_loader
     from pipeline.writer import verify, write_shards
 
     root, nusc = with_sweeps
@@ -277,5 +291,6 @@ def test_writer_verify_and_loader_work_unchanged_on_nuscenes_pairs(with_sweeps, 
     assert manifest["source"] == {"name": "nuscenes", "version": VERSION} and manifest["total_samples"] == 1
     assert verify(tmp_path / "out").ok
     batch = next(iter(build_loader(LoaderConfig(shards=str(tmp_path / "out"), num_workers=0, train=False))))
+    batch = batch_to_device(batch, "cpu")  # as the trainer gets it
     assert tuple(batch["images"].shape) == (1, 2, 6, 3, 56, 100) and bool(batch["has_depth"][0])
     assert batch["depth_range"][0].tolist() == pytest.approx([0.1, 80.0])

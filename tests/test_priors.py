@@ -178,7 +178,7 @@ def test_command_line_with_priors_writes_shards_the_loader_reads(checkpoints, tm
     da, sf = checkpoints
     out = tmp_path / "out"
     rc = build_shards_main(["ddad", "--dataroot", str(DDAD_ROOT), "--scenes", "scene_02", "--out", str(out),
-                            "--height", "56", "--width", "100", "--priors", "--depth-model", str(da),
+                            "--height", "64", "--width", "96", "--priors", "--depth-model", str(da),
                             "--sky-model", str(sf), "--device", "cpu", "--no-progress"])
     assert rc == 0 and verify(out).ok
     assert read_manifest(out)["build_args"]["priors"] == {"depth_model": str(da), "sky_model": str(sf)}

@@ -100,7 +100,7 @@ def test_tar_members_are_normalised(synthetic_shards):
     names = [ti.name for ti in infos]
     key = names[0].split(".")[0]
     first = [n for n in names if n.startswith(key + ".")]
-    assert first == sorted(first) and len(first) == 1 + 12 * 4  # json, jpg, depth, prior, sky
+    assert first == sorted(first) and len(first) == 2 + 12 * 4  # json, crc.json, jpg, depth, prior, sky
 
 
 # ----------------------------------------------------------------------------- determinism
@@ -181,13 +181,13 @@ def _member_offset(tar: Path, member_suffix: str) -> tuple[int, str]:
 def test_verify_passes_a_good_set(synthetic_shards):
     rep = verify(synthetic_shards)
     assert rep.ok, rep.summary()
-    assert rep.shards == 3 and rep.samples == 6 and rep.members == 6 * 49
+    assert rep.shards == 3 and rep.samples == 6 and rep.members == 6 * 50
 
 
 def test_verify_catches_a_flipped_byte(synthetic_shards, tmp_path):
     d = _copy(synthetic_shards, tmp_path / "flip")
     tar = d / "shard-000001.tar"
-    off, name = _member_offset(tar, ".json")
+    off, name = _member_offset(tar, "0.json")  # the metadata, not the checksum member "...crc.json"
     data = bytearray(tar.read_bytes())
     data[off + 1] ^= 0x20  # inside the JSON text: '"' -> '\x02'
     tar.write_bytes(bytes(data))
@@ -216,7 +216,7 @@ def test_verify_names_a_missing_member(synthetic_shards, tmp_path):
     d = tmp_path / "missing_member"
     d.mkdir()
     samples = list(iter_shard_samples(synthetic_shards / "shard-000000.tar"))
-    del samples[1]["f1.2.sky.png"]
+    del samples[1]["f1.2.sky.zst"]
     with open(d / "shard-000000.tar", "wb") as f:
         tw = wds.TarWriter(f, encoder=False)
         for s in samples:
@@ -228,7 +228,7 @@ def test_verify_names_a_missing_member(synthetic_shards, tmp_path):
     (d / "manifest.json").write_text(json.dumps(m))
     rep = verify(d)
     assert len(rep.problems) == 1, rep.problems
-    assert samples[1]["__key__"] in rep.problems[0] and "'f1.2.sky.png'" in rep.problems[0]
+    assert samples[1]["__key__"] in rep.problems[0] and "'f1.2.sky.zst'" in rep.problems[0]
 
 
 def test_read_manifest_errors_name_file_and_field(tmp_path):
@@ -246,7 +246,7 @@ def test_read_manifest_errors_name_file_and_field(tmp_path):
 
 
 def test_build_shards_job(tmp_path, capsys):
-    args = ["--scenes", "1", "--frames-per-scene", "3", "--height", "32", "--width", "48", "--samples-per-shard",
+    args = ["--scenes", "1", "--frames-per-scene", "3", "--height", "32", "--width", "64", "--samples-per-shard",
             "2", "--no-progress"]
     train, val = tmp_path / "train", tmp_path / "val"
     assert build_shards.main(["synthetic", "--out", str(train), *args]) == 0
@@ -267,3 +267,174 @@ def test_build_shards_job(tmp_path, capsys):
                          capture_output=True, text=True, env=env, timeout=120)
     assert res.returncode == 1, res.stdout + res.stderr
     assert "shard-000001.tar: sha256" in res.stdout
+
+
+# ----------------------------------------------------------------------------- issue 13: faults and bad input
+
+
+def test_verify_reports_what_a_truncated_shard_holds(synthetic_shards, tmp_path):
+    """Issue 13.10: a tar cut inside the first member of its second sample still holds the first sample."""
+    d = _copy(synthetic_shards, tmp_path / "cut")
+    tar = d / "shard-000001.tar"
+    with tarfile.open(tar) as tf:
+        infos = tf.getmembers()
+    second = infos[len(infos) // 2]  # 2 samples of 50 members: the first member of the second sample
+    assert second.name.split(".")[0] != infos[0].name.split(".")[0]
+    tar.write_bytes(tar.read_bytes()[: second.offset_data + second.size // 2])
+    rep = verify(d)
+    text = "\n".join(rep.problems)
+    first, second_key = read_manifest(d)["shards"][1]["keys"]
+    assert "shard-000001.tar: holds 1 samples (1 intact), manifest lists 2" in text, text
+    assert second_key in text and rep.samples == 5  # the other shards' 4 and this shard's first
+    assert sum("unreadable tar" in p for p in rep.problems) == 1
+
+
+@pytest.mark.parametrize("command", ["synthetic", "nuscenes", "ddad"])
+def test_builder_refuses_sizes_not_multiples_of_32_before_writing(tmp_path, capsys, command):
+    """Issue 13.9: a size the network cannot take is refused by name (exit 2) before anything is read or
+    written (the dataroot does not even exist: the size check comes first)."""
+    out = tmp_path / "out"
+    extra = [] if command == "synthetic" else ["--dataroot", str(tmp_path / "nowhere")]
+    rc = build_shards.main([command, *extra, "--out", str(out), "--height", "100", "--width", "192",
+                            "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--height 100" in err and "multiples of 32" in err and "--width" not in err.split(":")[2]
+    assert not out.exists()
+    rc = build_shards.main([command, *extra, "--out", str(out), "--height", "96", "--width", "150",
+                            "--no-progress"])
+    assert rc == 2 and "--width 150" in capsys.readouterr().err and not out.exists()
+
+
+def _as_schema_1(d: Path) -> None:
+    """Make a shard set's manifest say schema 1 (what every set built before schema 2 says)."""
+    m = json.loads((d / "manifest.json").read_text())
+    m["schema_version"] = 1
+    (d / "manifest.json").write_text(json.dumps(m))
+
+
+def test_an_older_schema_is_refused_with_the_command_that_rebuilds_it(tmp_path, capsys):
+    out = tmp_path / "train"
+    args = ["--scenes", "1", "--frames-per-scene", "3", "--height", "32", "--width", "64", "--seed", "4",
+            "--samples-per-shard", "2", "--no-progress"]
+    assert build_shards.main(["synthetic", "--out", str(out), *args]) == 0
+    before = read_manifest(out)
+    _as_schema_1(out)
+    with pytest.raises(ManifestError) as e:
+        read_manifest(out)
+    msg = str(e.value)
+    assert "schema_version 1, but this code reads schema 2" in msg and "CRC-32" in msg
+    command = msg.split("rebuild it with:\n  ", 1)[1]
+    assert command.startswith(f"python jobs/build_shards.py synthetic --out {out} ")
+    # the builder refuses to add to it too, naming the same command
+    assert build_shards.main(["synthetic", "--out", str(out), *args]) == 2
+    assert command in capsys.readouterr().err
+    # and the command, run as it is, rebuilds the same set
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    res = subprocess.run(command.replace("python ", f"{sys.executable} ", 1), shell=True, cwd=REPO, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    after = read_manifest(out)
+    for k in ("build_args", "source", "samples_per_shard", "shards_expected"):
+        assert after[k] == before[k], k
+    assert [s["sha256"] for s in after["shards"]] == [s["sha256"] for s in before["shards"]]
+    assert verify(out).ok
+
+
+def test_rebuild_commands_of_real_sources_parse_to_their_build_arguments():
+    """The flags rebuild_command writes for nuScenes and DDAD are the builder's own (parsed back here)."""
+    from pipeline.writer import rebuild_command
+
+    cases = {
+        "nuscenes": {"dataroot": "/data/nuscenes", "version": "v1.0-mini", "split": "mini_train",
+                     "source_frame": "next", "image_size": [448, 800], "skip_static": True,
+                     "static_threshold": 0.2, "top_aggressive": 30, "scenes": ["scene-0061"],
+                     "depth_range": [0.1, 80.0], "priors": {"depth_model": "/m/da", "sky_model": "/m/sf"}},
+        "ddad": {"dataroot": "/data/ddad", "dataset_json": "/data/ddad/ddad.json", "split": "val",
+                 "scenes": ["000150", "000151"], "image_size": [384, 640], "mask_dir": "/data/masks",
+                 "skip_static": False, "static_threshold": 0.1, "depth_range": [0.1, 200.0]},
+    }
+    for name, ba in cases.items():
+        cmd = rebuild_command({"source": {"name": name}, "build_args": ba, "samples_per_shard": 8}, "/out/x")
+        argv = __import__("shlex").split(cmd)
+        assert argv[:2] == ["python", "jobs/build_shards.py"]
+        a = build_shards.build_parser().parse_args(argv[2:])
+        assert (a.command, a.out, a.samples_per_shard, a.replace_older_schema) == (name, "/out/x", 8, True)
+        assert [a.height, a.width] == ba["image_size"] and [a.depth_min, a.depth_max] == ba["depth_range"]
+        assert a.dataroot == ba["dataroot"] and a.split == ba["split"] and a.skip_static == ba["skip_static"]
+        assert a.static_threshold == ba["static_threshold"]
+        if name == "nuscenes":
+            assert (a.version, a.source_frame, a.top_aggressive) == ("v1.0-mini", "next", 30)
+            assert (a.priors, a.depth_model, a.sky_model) == (True, "/m/da", "/m/sf")
+        else:
+            assert (a.dataset_json, a.scenes, a.mask_dir, a.priors) == (ba["dataset_json"], ba["scenes"],
+                                                                        ba["mask_dir"], False)
+    with pytest.raises(ValueError, match="lidar_beams"):
+        rebuild_command({"source": {"name": "synthetic"}, "build_args": {"lidar_beams": 64}}, "/o")
+
+
+def _children(pid: int) -> list[int]:
+    """PIDs whose parent is ``pid`` (from /proc)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state not in ("Z", "X")  # a zombie has exited (only its exit status is left for its new parent)
+
+
+def _published(d: Path) -> dict[str, int]:
+    return {p.name: p.stat().st_ino for p in d.glob("shard-*.tar")}
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_builder_workers_die_with_a_killed_parent_and_publish_nothing(tmp_path):
+    """Issue 13.8: kill -9 of build_shards.py --workers 2: its workers are gone within seconds, and no shard is
+    renamed into the folder after the parent died."""
+    import signal
+    import time
+
+    out = tmp_path / "out"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.Popen([sys.executable, "jobs/build_shards.py", "synthetic", "--out", str(out), "--scenes", "4",
+                             "--frames-per-scene", "4", "--height", "96", "--width", "160", "--samples-per-shard",
+                             "1", "--workers", "2", "--no-progress"], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 180
+        workers: list[int] = []
+        while time.monotonic() < deadline:  # until both workers run and the first shard is published
+            workers = _children(proc.pid)
+            if len(workers) >= 2 and out.exists() and _published(out):
+                break
+            assert proc.poll() is None, proc.stderr.read().decode()
+            time.sleep(0.05)
+        else:
+            pytest.fail("the build never got going")
+        workers = _children(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        at_kill = _published(out)
+        assert len(at_kill) < 16  # killed mid-build
+        gone_by = time.monotonic() + 5
+        while any(_alive(w) for w in workers) and time.monotonic() < gone_by:
+            time.sleep(0.05)
+        assert not [w for w in workers if _alive(w)], "builder workers outlived their parent"
+        time.sleep(2.0)  # a surviving worker would have finished a 1-sample shard by now
+        assert _published(out) == at_kill, "a shard was published after the parent died"
+    finally:  # only what this test started, by PID
+        if proc.poll() is None:
+            proc.kill()
+        for w in workers:
+            if _alive(w):
+                os.kill(w, signal.SIGKILL)

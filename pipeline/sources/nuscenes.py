@@ -161,8 +161,11 @@ def load_nuscenes(dataroot: str, version: str):
         raise NuScenesFormatError(f"nuScenes tables of version {version!r} missing: {table_dir} is not a directory")
     try:
         return NuScenes(version=version, dataroot=dataroot, verbose=False)
-    except (AssertionError, FileNotFoundError, KeyError) as e:
-        raise NuScenesFormatError(f"nuscenes-devkit could not load {table_dir}: {e!r}") from None
+    except FileNotFoundError as e:  # a table: its repr would drop the file name, so name it here
+        raise NuScenesFormatError(f"nuscenes-devkit could not load {table_dir}: file missing: "
+                                  f"{e.filename or e}") from None
+    except (AssertionError, KeyError) as e:  # the devkit's asserts name the file (e.g. a map mask)
+        raise NuScenesFormatError(f"nuscenes-devkit could not load {table_dir}: {type(e).__name__}: {e}") from None
 
 
 class NuScenesSource:
