@@ -3,21 +3,25 @@
 The pipeline, as named stages (each a small function or class, testable alone):
 
 main process, per epoch (``EpochPlan``, pure and deterministic):
-  1. ``read_shard_list``   manifest.json (or explicit (path, samples) pairs) -> [ShardInfo]
+  1. ``read_shard_list``   manifest.json of a folder, ``s3://`` or ``https://`` prefix (or explicit
+                           (path, samples) pairs) -> [ShardInfo]
   2. ``shuffle_shards``    permutation seeded by (seed, epoch), identical on every rank
   3. ``split_by_rank``     shards[rank::world_size]
   4. ``split_by_worker``   rank_shards[worker::num_workers]
   5. ``batch_quotas``      how many batches each worker of each rank yields (train mode)
 
 worker process (``FramePairStream``, a torch IterableDataset):
-  6. ``TarToSamples``      ``wds.tarfile_samples`` shard by shard; read errors (truncated
-                           or corrupt tar) are logged and counted, never fatal; a shard that
+  6. ``TarToSamples``      each shard streamed (``pipeline.storage.open_stream``: a local file,
+                           or a remote object read with resumed range requests and an optional
+                           local cache) and split into samples; a broken shard (truncated, corrupt,
+                           gone) is ONE read error, logged and counted, never fatal; a shard that
                            yields fewer samples than its manifest entry is counted too
   7. ``shuffle_samples``   seeded sample shuffle buffer (raw bytes, before decoding)
-  8. ``DecodeSamples``     ``pipeline.schema.decode_sample`` per sample: explicit per-member
-                           decoding, nothing is ever unpickled (WebDataset's default decoders
-                           are not used); a sample that fails decoding or validation is
-                           logged and counted, never fatal
+  8. ``DecodeSamples``     ``pipeline.schema.decode_sample`` per sample: every member's CRC-32
+                           checked first, then explicit per-member decoding, nothing is ever
+                           unpickled (WebDataset's default decoders are not used); a sample that
+                           fails (damaged bytes, decoding, validation) is logged naming its shard
+                           and key, counted, and skipped, never fatal
   9. ``collate``           FramePairs -> the batch dict of docs/ARCHITECTURE.md, built
                            directly in shared memory so the main process receives tensors;
                            a kind (depth/prior/sky/occ) that no sample of the batch has is sent
@@ -25,10 +29,12 @@ worker process (``FramePairStream``, a torch IterableDataset):
  10. ``ColorJitter``       optional photometric augmentation (pipeline/augment.py), images only
 
 Batching happens in the workers (9-10); the main process only forwards
-batches and adds up their ``stats``.  ``LoaderConfig.compact`` ships images
-as uint8 channels-last and masks as bool (a quarter of the bytes); the
-consumer calls ``to_float_batch`` on the device (jobs/benchmark_data.py
-measures both).
+batches and adds up their ``stats``.  By default (``LoaderConfig.compact``)
+batches carry images as uint8 channels-last and masks as bool (a quarter of
+their bytes through shared memory and to the GPU); the consumer calls
+``batch_to_device`` (a non-blocking copy, then ``to_float_batch`` on the
+device), which gives the float batch of docs/ARCHITECTURE.md
+(jobs/benchmark_data.py measures both forms).
 
 Equal batches on every rank (train mode)
 ----------------------------------------
@@ -76,18 +82,20 @@ import torch
 import webdataset as wds
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from pipeline import storage
 from pipeline.augment import ColorJitter
-from pipeline.schema import G, N, FramePair, ShardSchemaError, decode_sample
-from pipeline.writer import read_manifest
+from pipeline.schema import G, N, FramePair, ShardChecksumError, ShardSchemaError, decode_sample
+from pipeline.writer import ShardReadError, group_samples, iter_tar_stream, read_manifest
 
 log = logging.getLogger(__name__)
 
 STAT_KEYS = (
     "samples",           # samples decoded and delivered in batches
-    "read_errors",       # exceptions while opening/reading a tar (truncated, corrupt, missing file)
+    "read_errors",       # shards that could not be read to the end (truncated, corrupt, missing), one each
     "short_shards",      # shards that yielded fewer samples than their manifest entry
     "missing_samples",   # samples a short shard did not yield (manifest count - samples found)
-    "bad_samples",       # samples that failed decoding or validation (skipped)
+    "bad_samples",       # samples skipped: damaged bytes, failed decoding or validation
+    "corrupt_samples",   # of those, samples whose bytes fail their build-time CRC-32 (storage corruption)
     "repeated_samples",  # samples re-read to fill a worker's quota after skips (train mode)
 )
 STATS_ONLY = "__stats_only__"  # marks a worker's final message that carries counters but no batch
@@ -100,7 +108,8 @@ STATS_ONLY = "__stats_only__"  # marks a worker's final message that carries cou
 class LoaderConfig:
     """How to stream one shard set.
 
-    shards          shard directory with manifest.json, or a list of (tar path, sample count)
+    shards          shard set with manifest.json: a folder, ``s3://bucket/prefix`` or ``https://host/prefix``
+                    (pipeline/storage.py), or a list of (tar path or URL, sample count)
     batch_size      samples per batch per rank (B)
     num_workers     DataLoader worker processes per rank (0 = decode in the calling process)
     seed            seeds shard order, sample shuffle and augmentation, together with the epoch
@@ -112,10 +121,13 @@ class LoaderConfig:
     jitter          colour-jitter ranges used when augment is on
     prefetch_factor batches each worker prepares ahead (ignored with num_workers=0)
     pin_memory      pin batches in page-locked memory (for fast host-to-GPU copies)
-    compact         batches carry images as uint8 [0,255] channels-last [B,G,N,H,W,3] (as
-                    decoded) and sky/occ as bool: a quarter of the bytes between processes
-                    and to the GPU, no layout pass on the CPU; call ``to_float_batch`` on the
-                    device to get the documented float32 batch
+    compact         (default) batches carry images as uint8 [0,255] channels-last [B,G,N,H,W,3]
+                    (as decoded) and sky/occ as bool: a quarter of their bytes between
+                    processes and to the GPU, no layout pass on the CPU; ``batch_to_device``
+                    gives the documented float32 batch on the device.  False: float32 batches
+                    straight from the workers
+    cache_dir       remote shards (s3://, https://) are also kept here, named by their sha256,
+                    and read from here once complete (None: streamed every epoch)
     """
 
     shards: str | Sequence[tuple[str, int]]
@@ -128,7 +140,8 @@ class LoaderConfig:
     jitter: ColorJitter = field(default_factory=ColorJitter)
     prefetch_factor: int = 2
     pin_memory: bool = False
-    compact: bool = False
+    compact: bool = True
+    cache_dir: str | None = None
 
     def __post_init__(self):
         if int(self.batch_size) < 1:
@@ -148,28 +161,32 @@ class LoaderConfig:
 
 @dataclass(frozen=True)
 class ShardInfo:
-    """One tar shard: its path and the number of samples the manifest promises."""
+    """One tar shard: its path or URL, the number of samples the manifest promises, its sha256 (if known)."""
 
     path: str
     samples: int
+    sha256: str | None = None
 
 
 def read_shard_list(shards: str | Path | Sequence[tuple[str, int]]) -> list[ShardInfo]:
     """Stage 1: the shard list, in manifest order.
 
-    ``shards`` is a shard-set directory (its ``manifest.json`` is read and
-    checked by ``pipeline.writer.read_manifest``; an incomplete build is
-    refused), or a list of (tar path, sample count).
+    ``shards`` is a shard set (a folder, or an ``s3://`` / ``https://`` prefix:
+    its ``manifest.json`` is read from the same place and checked by
+    ``pipeline.writer.read_manifest``; an incomplete build is refused), or a
+    list of (tar path or URL, sample count).
     """
     if isinstance(shards, (str, Path)):
-        manifest = read_manifest(shards)  # raises ManifestError naming the file and field
+        where = str(shards)
+        manifest = read_manifest(where)  # raises ManifestError naming the file and field
+        path = storage.join(where, "manifest.json")
         if not manifest["complete"]:
-            raise ValueError(f"{Path(shards) / 'manifest.json'}: incomplete build ({len(manifest['shards'])} of "
+            raise ValueError(f"{path}: incomplete build ({len(manifest['shards'])} of "
                              f"{manifest['shards_expected']} shards); finish it with jobs/build_shards.py "
                              "before training on it")
         if not manifest["shards"]:
-            raise ValueError(f"{Path(shards) / 'manifest.json'}: the shard set lists no shards")
-        out = [ShardInfo(str(Path(shards) / e["name"]), int(e["samples"])) for e in manifest["shards"]]
+            raise ValueError(f"{path}: the shard set lists no shards")
+        out = [ShardInfo(storage.join(where, e["name"]), int(e["samples"]), e["sha256"]) for e in manifest["shards"]]
     else:
         out = []
         for i, item in enumerate(shards):
@@ -305,25 +322,43 @@ class StageStats:
 class TarToSamples:
     """Stage 6: shard infos -> raw samples ``{"__key__", "__url__", member: bytes}``.
 
-    Reads each shard with ``wds.tarfile_samples`` and a handler that logs and
-    counts every exception (a truncated or corrupt tar, an unreadable member)
-    and carries on.  After each shard it compares the samples found with the
-    manifest count: tar streams that end cleanly at a member boundary look
-    complete to ``tarfile``, so this is what catches a shard cut short there.
+    Streams each shard (``pipeline.storage.open_stream``: a local file, or a
+    remote object whose broken reads are resumed, cached in ``cache_dir`` when
+    given) through ``pipeline.writer.iter_tar_stream``.  A shard that cannot be
+    opened (missing file or object) or read to its end (truncated, corrupt) is
+    one read error, logged with its path, and the stream moves on to the next
+    shard; the sample being read when it broke is still passed on (decoding
+    decides whether it is whole).  After each shard the samples found are
+    compared with the manifest count: tar streams that end cleanly at a member
+    boundary look complete to ``tarfile``, so this is what catches a shard cut
+    short there.
     """
 
-    def __init__(self, stats: StageStats):
+    def __init__(self, stats: StageStats, cache_dir: str | None = None):
         self.stats = stats
+        self.cache_dir = cache_dir
 
-    def _handler(self, exn: BaseException) -> bool:
-        self.stats.add("read_errors")
-        log.warning("skipping unreadable tar data: %s: %s", type(exn).__name__, exn)
-        return True  # continue with the next member / shard
+    def _samples(self, shard: ShardInfo) -> Iterator[dict]:
+        try:
+            stream = storage.open_stream(shard.path, sha256=shard.sha256, cache_dir=self.cache_dir)
+        except OSError as e:
+            self.stats.add("read_errors")
+            log.warning("%s: cannot open the shard (%s: %s); skipping it", shard.path, type(e).__name__, e)
+            return
+        try:
+            for raw in group_samples(iter_tar_stream(stream, shard.path), shard.path):
+                raw["__url__"] = shard.path
+                yield raw
+        except ShardReadError as e:
+            self.stats.add("read_errors")
+            log.warning("skipping the rest of the shard: %s", e)
+        finally:
+            stream.close()
 
     def __call__(self, shards: Iterator[ShardInfo]) -> Iterator[dict]:
         for shard in shards:
             found = 0
-            for raw in wds.tarfile_samples([{"url": shard.path}], handler=self._handler):
+            for raw in self._samples(shard):
                 found += 1
                 yield raw
             if found < shard.samples:
@@ -357,9 +392,13 @@ class DecodeSamples:
         for raw in raws:
             try:
                 yield decode_sample(raw)
+            except ShardChecksumError as e:
+                self.stats.add("bad_samples")
+                self.stats.add("corrupt_samples")
+                log.warning("skipping damaged sample of shard %s: %s", raw.get("__url__", "?"), e)
             except ShardSchemaError as e:
                 self.stats.add("bad_samples")
-                log.warning("skipping sample from %s: %s", raw.get("__url__", "?"), e)
+                log.warning("skipping sample of shard %s: %s", raw.get("__url__", "?"), e)
             except Exception as e:  # a decoder bug or odd bytes must not kill the epoch either
                 self.stats.add("bad_samples")
                 log.warning("skipping sample %r from %s: %s: %s", raw.get("__key__", "?"), raw.get("__url__", "?"),
@@ -532,6 +571,19 @@ def to_float_batch(batch: dict) -> dict:
     return out
 
 
+def batch_to_device(batch: dict, device: torch.device | str) -> dict:
+    """A loader batch -> the float32 batch of docs/ARCHITECTURE.md on ``device``; the one place it happens.
+
+    Every tensor is copied with ``non_blocking=True`` (from page-locked memory
+    on CUDA the copy overlaps with host work; CUDA's stream order makes later
+    kernels wait for it), then a compact batch is converted on the device
+    (``to_float_batch``): uint8 images and bool masks cross the bus, not
+    float32.  Non-tensor entries (``key``, ``stats``) are passed through.
+    """
+    moved = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+    return to_float_batch(moved)
+
+
 def _jitter_compact(images: torch.Tensor, jitter: ColorJitter, rng: np.random.Generator) -> None:
     """Colour jitter of compact uint8 images [B,G,N,H,W,3] in place (float in between, rounded back)."""
     x = images.permute(0, 1, 2, 5, 3, 4).to(torch.float32, memory_format=torch.contiguous_format).div_(255.0)
@@ -586,7 +638,7 @@ class FramePairStream(IterableDataset):
                 order = [shards[i] for i in np.random.default_rng(seed).permutation(len(shards))]
                 log.warning("rank %d worker %d: re-reading its shards (pass %d) to fill its quota of %d batches "
                             "after skipped samples", plan.rank, worker, pass_index + 1, plan.quotas[worker])
-            raws = TarToSamples(stats)(iter(order))
+            raws = TarToSamples(stats, cfg.cache_dir)(iter(order))
             if cfg.train:
                 raws = shuffle_samples(raws, cfg.shuffle_buffer, random.Random(str(seed)))
             good = 0

@@ -20,7 +20,7 @@ import torch
 import webdataset as wds
 
 from pipeline import loader as L
-from pipeline.schema import G, N, FramePair, decode_sample, encode_sample, image_member
+from pipeline.schema import SCHEMA_VERSION, G, N, FramePair, add_checksums, decode_sample, encode_sample, image_member
 
 H, W = 16, 24
 YAWS_DEG = (0.0, -55.0, -110.0, 180.0, 110.0, 55.0)  # clockwise ring seen from above
@@ -80,7 +80,7 @@ def write_shard_set(root: Path, sizes, seed=0, extra_members=None, **kinds) -> d
         entries.append({"name": name, "samples": size, "bytes": len(data), "keys": keys,
                         "sha256": hashlib.sha256(data).hexdigest()})
     # pipeline/writer.py's manifest format (uneven shard sizes are what the writer cannot make)
-    manifest = {"manifest_version": 1, "schema_version": 1, "source": {"name": "test", "version": "0"},
+    manifest = {"manifest_version": 1, "schema_version": SCHEMA_VERSION, "source": {"name": "test", "version": "0"},
                 "build_args": {"sizes": list(sizes), "seed": seed}, "samples_per_shard": max(sizes),
                 "shards_expected": len(sizes), "samples_expected": sum(sizes), "complete": True,
                 "total_samples": sum(sizes), "shards": entries}
@@ -103,10 +103,12 @@ class RandomPairs:
         return make_pair(f"synthetic-w-{i:04d}", np.random.default_rng(i))
 
 
-def run_epoch(cfg: L.LoaderConfig, rank: int, world_size: int, epoch: int):
+def run_epoch(cfg: L.LoaderConfig, rank: int, world_size: int, epoch: int, raw: bool = False):
+    """(loader, batches, keys) of one epoch; the batches as the trainer gets them (``batch_to_device``
+    on the CPU: the documented float batch) unless ``raw`` (as the loader yields them)."""
     ld = L.build_loader(cfg, rank=rank, world_size=world_size)
     ld.set_epoch(epoch)
-    batches = list(ld)
+    batches = list(ld) if raw else [L.batch_to_device(b, "cpu") for b in ld]
     return ld, batches, [k for b in batches for k in b["key"]]
 
 
@@ -248,7 +250,7 @@ def test_truncated_tar_and_corrupt_jpeg_are_skipped_and_counted(tmp_path, caplog
     ld, batches, keys = run_epoch(cfg, 0, 1, 0)
     assert sorted(keys) == sorted(expected)  # the rest of the data still arrives
     st = ld.stats
-    assert st["read_errors"] >= 1
+    assert st["read_errors"] == 1  # one truncated tar is one read error (issue 13.10), not one per layer
     assert st["short_shards"] == 1 and st["missing_samples"] == 1  # sample 3 of shard 1 never arrives
     assert st["bad_samples"] == 2  # the partial sample 2 of shard 1 + the corrupt JPEG
     assert st["samples"] == len(expected)
@@ -260,6 +262,46 @@ def test_truncated_tar_and_corrupt_jpeg_are_skipped_and_counted(tmp_path, caplog
     assert len(batches) == len(ld) == 6
     assert ld.stats["bad_samples"] >= 2 and ld.stats["repeated_samples"] >= 1
     assert set(keys) <= expected
+
+
+def _flip_byte_inside_member(tar: Path, member_name: str, at: float = 0.6) -> None:
+    """Flip one bit of the byte at fraction ``at`` of a member's data, in the tar file on disk."""
+    import tarfile
+    with tarfile.open(tar) as tf:
+        m = tf.getmember(member_name)
+    data = bytearray(tar.read_bytes())
+    data[m.offset_data + int(m.size * at)] ^= 0x04
+    tar.write_bytes(bytes(data))
+
+
+def test_a_flipped_byte_inside_a_jpeg_is_skipped_counted_and_named(tmp_path, caplog):
+    """Issue 13.6: the damaged JPEG still decodes (to another image, no error) yet is never trained on."""
+    from pipeline.writer import iter_shard_samples, write_shards
+    write_shards(RandomPairs(6), tmp_path, samples_per_shard=2, workers=1, progress=False)
+    tar = tmp_path / "shard-000001.tar"
+    bad_key = "synthetic-w-0003"
+    member = f"{bad_key}.{image_member(1, 4)}"
+    good = [raw for raw in iter_shard_samples(tar) if raw["__key__"] == bad_key][0][image_member(1, 4)]
+    _flip_byte_inside_member(tar, member)
+    flipped = [raw for raw in iter_shard_samples(tar) if raw["__key__"] == bad_key][0][image_member(1, 4)]
+    # the premise: OpenCV decodes the damaged JPEG without an error, to a different image
+    a = cv2.imdecode(np.frombuffer(good, np.uint8), cv2.IMREAD_COLOR)
+    b = cv2.imdecode(np.frombuffer(flipped, np.uint8), cv2.IMREAD_COLOR)
+    assert b is not None and b.shape == a.shape and not np.array_equal(a, b)
+    for train in (False, True):
+        caplog.clear()
+        cfg = L.LoaderConfig(str(tmp_path), batch_size=1, num_workers=0, train=train, shuffle_buffer=0)
+        with caplog.at_level("WARNING", logger="pipeline.loader"):
+            ld, batches, keys = run_epoch(cfg, 0, 1, 0)
+        assert ld.stats["bad_samples"] == 1 and ld.stats["corrupt_samples"] == 1 and ld.stats["read_errors"] == 0
+        assert bad_key not in keys[:5]  # first pass: every other sample, the damaged one skipped
+        if not train:
+            assert sorted(keys) == sorted(f"synthetic-w-{i:04d}" for i in range(6) if i != 3)
+        else:
+            assert len(batches) == len(ld) == 6 and ld.stats["repeated_samples"] == 1  # quota topped up
+            assert bad_key not in keys
+        msgs = [r.getMessage() for r in caplog.records if bad_key in r.getMessage()]
+        assert len(msgs) == 1 and str(tar) in msgs[0] and image_member(1, 4) in msgs[0], caplog.text
 
 
 def test_all_broken_worker_fails_loudly_in_train_mode(tmp_path):
@@ -396,11 +438,12 @@ def test_manifest_errors_name_the_file(tmp_path):
 def test_compact_batches_convert_to_the_float_batch(tmp_path):
     write_shard_set(tmp_path, [2, 1])
     base = dict(shards=str(tmp_path), batch_size=2, num_workers=1, train=False)
-    full = run_epoch(L.LoaderConfig(**base), 0, 1, 0)[1]
-    compact = run_epoch(L.LoaderConfig(**base, compact=True), 0, 1, 0)[1]
+    full = run_epoch(L.LoaderConfig(**base, compact=False), 0, 1, 0, raw=True)[1]
+    compact = run_epoch(L.LoaderConfig(**base), 0, 1, 0, raw=True)[1]  # compact is the default
     assert compact[0]["images"].dtype == torch.uint8 and compact[0]["sky"].dtype == torch.bool
+    assert full[0]["images"].dtype == torch.float32
     for f, c in zip(full, compact):
-        c = L.to_float_batch(c)
+        c = L.batch_to_device(c, "cpu")
         for k in ("images", "K", "E", "T_world_ego", "depth", "prior", "sky", "occ", "depth_range"):
             assert c[k].dtype == torch.float32 and torch.equal(f[k], c[k]), k
         assert f["key"] == c["key"]
@@ -438,8 +481,8 @@ def test_compact_augmentation_matches_the_float_path(tmp_path):
     write_shard_set(tmp_path, [2, 2], sky=False)
     base = dict(shards=str(tmp_path), batch_size=2, num_workers=0, seed=3, augment=True,
                 jitter=L.ColorJitter(p=1.0))
-    full = run_epoch(L.LoaderConfig(**base), 0, 1, 0)[1]
-    compact = run_epoch(L.LoaderConfig(**base, compact=True), 0, 1, 0)[1]
+    full = run_epoch(L.LoaderConfig(**base, compact=False), 0, 1, 0, raw=True)[1]
+    compact = run_epoch(L.LoaderConfig(**base, compact=True), 0, 1, 0, raw=True)[1]
     for f, c in zip(full, compact):
         assert f["key"] == c["key"]
         c = L.to_float_batch(c)
@@ -494,7 +537,7 @@ def test_worker_batches_equal_in_process_collate_with_absent_kinds(tmp_path, com
     """Kinds no sample has are made in the main process (DeferredZeros): the batch is still exactly collate's."""
     pairs = write_shard_set(tmp_path, [2, 2], prior=False, sky=False, occ=False)
     cfg = L.LoaderConfig(str(tmp_path), batch_size=2, num_workers=1, train=False, compact=compact)
-    _, batches, keys = run_epoch(cfg, 0, 1, 0)
+    _, batches, keys = run_epoch(cfg, 0, 1, 0, raw=True)
     assert sorted(keys) == sorted(pairs) and len(batches) == 2
     for b in batches:
         ref = L.collate([decode_sample(encode_sample(pairs[k])) for k in b["key"]], compact=compact)

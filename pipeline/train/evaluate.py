@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from pipeline.loader import batch_to_device
 from semismd.metrics import DEPTH_METRICS, DepthMetricAccumulator
 from pipeline.train.tracking import depth_mosaic, write_png
 
@@ -74,7 +75,7 @@ def evaluate(model: torch.nn.Module, loader, accelerator, *, cameras: list[str],
         for i, batch in enumerate(loader):
             if max_batches and i >= max_batches:
                 break
-            batch = to_device(batch, device)
+            batch = batch_to_device(batch, device)
             with autocast():
                 out = model(batch["images"], batch["K"], batch["E"])
             pred = out["depth"][0][:, 0].float()  # [B,N,1,H,W] target frame, full resolution

@@ -38,11 +38,11 @@ from pathlib import Path
 
 import torch
 
-from pipeline.loader import LoaderConfig, build_loader
+from pipeline.loader import LoaderConfig, batch_to_device, build_loader
 from pipeline.schema import CAMERA_RINGS
 from pipeline.train.checkpoint import CheckpointError, CheckpointManager, resolve_resume, write_atomic
 from pipeline.train.config import ConfigError, TrainConfig, check_weight_files, flatten, to_yaml
-from pipeline.train.evaluate import evaluate, to_device
+from pipeline.train.evaluate import evaluate
 from pipeline.train.schedule import build_schedule, set_lr
 from pipeline.train.tracking import Tracker, local_artifact_root, resolve_tracking_uri
 from semismd.losses import LOSS_NAMES, SemiSMDLoss
@@ -517,7 +517,7 @@ def _loop(cfg, acc, model, core, optimizer, loss_fn, sam, train_loader, val_load
                 if not range_checked and acc.is_main_process:
                     _check_depth_range(batch, cfg, console)
                     range_checked = True
-                batch = to_device(batch, device)
+                batch = batch_to_device(batch, device)
                 t_compute = time.perf_counter()
                 window["data"] += t_compute - t_data
                 with acc.accumulate(model):
