@@ -29,6 +29,15 @@ def free_port() -> int:
     return port
 
 
+def _die_with_parent() -> None:
+    """In the server's child process: end it when the test process ends, however that ends (Linux)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG
+
+
 class MotoServer:
     """``python -m moto.server -H 127.0.0.1 -p PORT``; ``url`` once up; ``stop()`` ends it by its PID."""
 
@@ -36,7 +45,7 @@ class MotoServer:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(self.port)],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=_die_with_parent)
         deadline = time.monotonic() + 60
         while True:
             try:

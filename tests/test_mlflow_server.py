@@ -1,8 +1,11 @@
 """Training against a real MLflow tracking server.
 
-``.ci/run`` starts ``mlflow server`` on 127.0.0.1 with a sqlite store, exports
-SEMISMD_TEST_MLFLOW_SERVER=http://127.0.0.1:PORT and stops the server by its PID
-afterwards.  Without that variable (a local ``pytest``) the test is skipped.
+``.ci/run`` starts ``mlflow server`` on 127.0.0.1 with a sqlite store and its
+artifacts in an S3-compatible server (moto, also on 127.0.0.1), exports
+SEMISMD_TEST_MLFLOW_SERVER=http://127.0.0.1:PORT (and SEMISMD_TEST_MLFLOW_ARTIFACTS,
+SEMISMD_TEST_S3_ENDPOINT, so the test checks the artifacts landed in the bucket)
+and stops the servers by their PIDs afterwards.  Without SEMISMD_TEST_MLFLOW_SERVER
+(a local ``pytest``) the test is skipped.
 """
 import os
 from pathlib import Path
@@ -57,3 +60,16 @@ def test_train_against_server_and_read_back(tmp_path, monkeypatch):
     local = Path(client.download_artifacts(res.mlflow_run_id, "", str(tmp_path / "dl")))
     assert load_config(local / "config.yaml") == cfg
     assert len(list((local / "vis").rglob("*.png"))) == 1
+    artifacts = os.environ.get("SEMISMD_TEST_MLFLOW_ARTIFACTS", "")
+    if artifacts.startswith("s3://"):  # .ci/run: the server stores artifacts in its S3-compatible server
+        import boto3
+
+        bucket, _, prefix = artifacts[len("s3://"):].partition("/")
+        s3 = boto3.client("s3", endpoint_url=os.environ["SEMISMD_TEST_S3_ENDPOINT"], region_name="us-east-1",
+                          aws_access_key_id="ci", aws_secret_access_key="ci")
+        keys = [o["Key"] for page in s3.get_paginator("list_objects_v2").paginate(Bucket=bucket, Prefix=prefix)
+                for o in page.get("Contents", [])]
+        mine = [k for k in keys if f"/{res.mlflow_run_id}/" in k]
+        assert any(k.endswith("/config.yaml") for k in mine) and any(k.endswith(".png") for k in mine), keys
+        body = s3.get_object(Bucket=bucket, Key=next(k for k in mine if k.endswith("/config.yaml")))["Body"].read()
+        assert body == (local / "config.yaml").read_bytes()
