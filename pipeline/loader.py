@@ -82,9 +82,10 @@ import torch
 import webdataset as wds
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from pipeline import storage
+from pipeline import schema, storage
 from pipeline.augment import ColorJitter
-from pipeline.schema import G, N, FramePair, ShardChecksumError, ShardSchemaError, decode_sample
+from pipeline.schema import (G, N, OPTIONAL_KINDS, FramePair, SampleSlots, ShardChecksumError, ShardSchemaError,
+                             decode_header, decode_pixels, decode_sample, mask_bytes)
 from pipeline.writer import ShardReadError, group_samples, iter_tar_stream, read_manifest
 
 log = logging.getLogger(__name__)
@@ -390,19 +391,96 @@ class DecodeSamples:
 
     def __call__(self, raws: Iterator[dict]) -> Iterator[FramePair]:
         for raw in raws:
-            try:
-                yield decode_sample(raw)
-            except ShardChecksumError as e:
-                self.stats.add("bad_samples")
-                self.stats.add("corrupt_samples")
-                log.warning("skipping damaged sample of shard %s: %s", raw.get("__url__", "?"), e)
-            except ShardSchemaError as e:
-                self.stats.add("bad_samples")
-                log.warning("skipping sample of shard %s: %s", raw.get("__url__", "?"), e)
-            except Exception as e:  # a decoder bug or odd bytes must not kill the epoch either
-                self.stats.add("bad_samples")
-                log.warning("skipping sample %r from %s: %s: %s", raw.get("__key__", "?"), raw.get("__url__", "?"),
-                            type(e).__name__, e)
+            pair = self.guarded(decode_sample, raw)
+            if pair is not None:
+                yield pair
+
+    def guarded(self, decode, raw: dict):
+        """``decode(raw)``, or None after logging and counting why the sample is skipped."""
+        try:
+            return decode(raw)
+        except ShardChecksumError as e:
+            self.stats.add("bad_samples")
+            self.stats.add("corrupt_samples")
+            log.warning("skipping damaged sample of shard %s: %s", raw.get("__url__", "?"), e)
+        except ShardSchemaError as e:
+            self.stats.add("bad_samples")
+            log.warning("skipping sample of shard %s: %s", raw.get("__url__", "?"), e)
+        except Exception as e:  # a decoder bug or odd bytes must not kill the epoch either
+            self.stats.add("bad_samples")
+            log.warning("skipping sample %r from %s: %s: %s", raw.get("__key__", "?"), raw.get("__url__", "?"),
+                        type(e).__name__, e)
+        return None
+
+
+class CompactBatchAssembler:
+    """Stages 8-9 for compact batches: each sample decoded straight into its slot of the batch's tensors.
+
+    ``add(raw)`` checks the sample (``schema.decode_header``: checksums, then
+    metadata) and decodes its members (``schema.decode_pixels``) directly into
+    slot ``i`` of tensors that live in shared memory in a worker: no per-sample
+    arrays, no copy into the batch (each new page of shared memory costs as
+    much as decoding into it, so it is written once).  The compact forms are
+    the shard's own codes: uint8 RGB, int16 bit patterns of the uint16 depth
+    and prior codes, packed mask bits.  A sample that fails raises (the
+    caller counts it) and leaves its slot to the next sample, which overwrites
+    it whole.  Kinds that no sample of the batch has stay ``DeferredZeros``.
+    """
+
+    def __init__(self, batch_size: int, shared_memory: bool):
+        self.b = batch_size
+        self.shared = shared_memory
+        self._reset()
+
+    def _reset(self) -> None:
+        self.out: dict | None = None
+        self.hw: tuple[int, int] | None = None
+        self.keys: list[str] = []
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def add(self, raw: dict) -> bool:
+        header = decode_header(raw)
+        h, w = header.image_size
+        if self.out is None:
+            self.hw = (h, w)
+            self.out = _batch_tensors(self.b, h, w, True, set(header.kinds), self.shared)
+        elif (h, w) != self.hw:
+            raise ShardSchemaError(header.key, "images", f"size {(h, w)} differs from {self.hw} of "
+                                   f"{self.keys[0]!r} in the same batch")
+        out, i = self.out, len(self.keys)
+        for kind in OPTIONAL_KINDS:
+            t = out[kind]
+            if kind in header.kinds and isinstance(t, DeferredZeros):  # the first of the batch to have it
+                out[kind] = t = _allocate({kind: (t.shape, t.dtype)}, self.shared)[kind]
+            if kind not in header.kinds and not isinstance(t, DeferredZeros):
+                t[i].zero_()  # the slot may hold a sample that failed half-way
+        view = {k: out[k][i].numpy()[:, :, 0] if k != "occ" else out[k][i].numpy()[:, 0]
+                for k in OPTIONAL_KINDS if k in header.kinds}
+        decode_pixels(raw, header, SampleSlots(images=out["images"][i].numpy(), **view))
+        p = header.pair
+        out["K"][i].copy_(torch.from_numpy(p.K))
+        out["E"][i].copy_(torch.from_numpy(p.E))
+        out["T_world_ego"][i].copy_(torch.from_numpy(p.T_world_ego))
+        out["depth_range"][i] = torch.tensor([float(v) for v in p.depth_range])
+        for kind in OPTIONAL_KINDS:
+            out[f"has_{kind}"][i] = kind in header.kinds
+        self.keys.append(header.key)
+        return True
+
+    def full(self) -> bool:
+        return len(self.keys) == self.b
+
+    def take(self) -> dict:
+        """The batch so far (a partial one as views of its first samples); the assembler starts a new one."""
+        n, out = len(self.keys), self.out
+        if n < self.b:
+            out = {k: (v[:n] if torch.is_tensor(v) else DeferredZeros((n, *v.shape[1:]), v.dtype))
+                   for k, v in out.items()}
+        out["key"] = self.keys
+        self._reset()
+        return out
 
 
 # ----------------------------------------------------------------------------- stage 9: collate
@@ -473,7 +551,8 @@ class DeferredZeros:
         """The zero tensor ``shape`` ``dtype`` (page-locked when ``pin``, like the rest of a pinned batch)."""
         if pin:
             return torch.zeros(self.shape, dtype=self.dtype, pin_memory=True)
-        np_dtype = {torch.float32: np.float32, torch.bool: np.bool_}[self.dtype]
+        np_dtype = {torch.float32: np.float32, torch.bool: np.bool_, torch.int16: np.int16,
+                    torch.uint8: np.uint8}[self.dtype]
         return torch.from_numpy(np.zeros(self.shape, dtype=np_dtype))
 
 
@@ -514,22 +593,9 @@ def _collate(pairs: Sequence[FramePair], shared_memory: bool, compact: bool, def
         if p.image_size != (h, w):
             raise ShardSchemaError(p.key, "images", f"size {p.image_size} differs from {(h, w)} of "
                                    f"{pairs[0].key!r} in the same batch")
-    f32, mask = torch.float32, (torch.bool if compact else torch.float32)
-    kinds = {"depth": ((G, N, 1, h, w), f32), "prior": ((G, N, 1, h, w), f32), "sky": ((G, N, 1, h, w), mask),
-             "occ": ((N, 1, h, w), mask)}
-    image_spec = ((b, G, N, h, w, 3), torch.uint8) if compact else ((b, G, N, 3, h, w), f32)
-    specs = {"images": image_spec, "K": ((b, G, N, 3, 3), f32),
-             "E": ((b, N, 4, 4), f32), "T_world_ego": ((b, G, 4, 4), f32), "depth_range": ((b, 2), f32)}
-    deferred = {}
-    for kind, (shape, dt) in kinds.items():
-        if defer_absent and all(getattr(p, kind) is None for p in pairs):
-            deferred[kind] = DeferredZeros((b, *shape), dt)
-        else:
-            specs[kind] = ((b, *shape), dt)
-        specs[f"has_{kind}"] = ((b,), torch.bool)
-    made = _allocate(specs, shared_memory)
-    order = ["images", "K", "E", "T_world_ego", "depth_range"] + [k for kind in kinds for k in (kind, f"has_{kind}")]
-    out = {k: made[k] if k in made else deferred[k] for k in order}  # the key order collate always had
+    kinds = _kind_specs(h, w, compact)
+    present = {kind for kind in kinds if any(getattr(p, kind) is not None for p in pairs)}
+    out = _batch_tensors(b, h, w, compact, present if defer_absent else set(kinds), shared_memory)
     images = out["images"]
     for i, p in enumerate(pairs):
         if compact:
@@ -546,28 +612,89 @@ def _collate(pairs: Sequence[FramePair], shared_memory: bool, compact: bool, def
         for kind, (shape, _) in kinds.items():
             arr = getattr(p, kind)
             if arr is not None:  # absent: stays zero, has_<kind> stays False
+                if compact:
+                    arr = _compact_codes(kind, arr)
                 out[kind][i].copy_(torch.from_numpy(np.ascontiguousarray(arr)).reshape(shape))
                 out[f"has_{kind}"][i] = True
     out["key"] = [p.key for p in pairs]
     return out
 
 
+def _kind_specs(h: int, w: int, compact: bool) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """Per optional kind: (shape of one sample, dtype) in the float or the compact batch."""
+    if not compact:
+        f32 = torch.float32
+        return {"depth": ((G, N, 1, h, w), f32), "prior": ((G, N, 1, h, w), f32), "sky": ((G, N, 1, h, w), f32),
+                "occ": ((N, 1, h, w), f32)}
+    nb = mask_bytes(h, w)
+    return {"depth": ((G, N, 1, h, w), torch.int16), "prior": ((G, N, 1, h, w), torch.int16),
+            "sky": ((G, N, 1, nb), torch.uint8), "occ": ((N, 1, nb), torch.uint8)}
+
+
+def _batch_tensors(b: int, h: int, w: int, compact: bool, kinds: set, shared: bool) -> dict:
+    """The tensors of a batch of ``b`` samples, zero-filled (one shared-memory block with ``shared``); the
+    optional kinds not in ``kinds`` are ``DeferredZeros``.  In the key order batches always had."""
+    f32 = torch.float32
+    image_spec = ((b, G, N, h, w, 3), torch.uint8) if compact else ((b, G, N, 3, h, w), f32)
+    specs = {"images": image_spec, "K": ((b, G, N, 3, 3), f32),
+             "E": ((b, N, 4, 4), f32), "T_world_ego": ((b, G, 4, 4), f32), "depth_range": ((b, 2), f32)}
+    deferred = {}
+    for kind, (shape, dt) in _kind_specs(h, w, compact).items():
+        if kind in kinds:
+            specs[kind] = ((b, *shape), dt)
+        else:
+            deferred[kind] = DeferredZeros((b, *shape), dt)
+        specs[f"has_{kind}"] = ((b,), torch.bool)
+    made = _allocate(specs, shared)
+    order = ["images", "K", "E", "T_world_ego", "depth_range"] + [k for kind in OPTIONAL_KINDS
+                                                                  for k in (kind, f"has_{kind}")]
+    return {k: made[k] if k in made else deferred[k] for k in order}
+
+
+def _compact_codes(kind: str, arr: np.ndarray) -> np.ndarray:
+    """A FramePair's float depth/prior or bool mask -> its compact batch form (the shard's stored codes).
+
+    depth/prior: the uint16 codes (``schema.encode_depth`` / ``encode_prior``) as int16 bit patterns;
+    masks: ``np.packbits`` of each image, row-major.
+    """
+    if kind == "depth":
+        return schema.encode_depth(arr).view(np.int16)
+    if kind == "prior":
+        return schema.encode_prior(arr).view(np.int16)
+    lead = arr.shape[:-2]
+    flat = np.asarray(arr, dtype=bool).reshape(-1, arr.shape[-2] * arr.shape[-1])
+    return np.packbits(flat, axis=1).reshape(*lead, -1)
+
+
 def to_float_batch(batch: dict) -> dict:
     """A ``compact`` batch -> the documented float32 batch, on whatever device it is (no-op if already float).
 
     images uint8 [B,G,N,H,W,3] in [0,255] -> float32 [B,G,N,3,H,W] in [0,1];
-    sky/occ bool -> float32 {0,1}.  Returns a new dict.
+    depth/prior int16 [...,1,H,W] (uint16 codes) -> float32 codes / 256 (metres) and / 65535, exactly the
+    values ``schema.decode_sample`` gives; sky/occ uint8 [...,1,ceil(H*W/8)] packed bits -> float32 {0,1}
+    [...,1,H,W] (bool masks, as older compact batches had, -> float32 too).  Returns a new dict.
     """
     out = dict(batch)
-    if out["images"].dtype == torch.uint8:
-        x = out["images"]
+    x = out["images"]
+    if x.dtype == torch.uint8:
         if x.ndim != 6 or x.shape[-1] != 3:
             raise ValueError(f"compact images must be uint8 [B,G,N,H,W,3], got {tuple(x.shape)}")
+        h, w = x.shape[3], x.shape[4]
         out["images"] = x.permute(0, 1, 2, 5, 3, 4).to(torch.float32, memory_format=torch.contiguous_format)
         out["images"].div_(255.0)
+    else:
+        h, w = x.shape[-2], x.shape[-1]
+    for k, scale in (("depth", schema.DEPTH_SCALE), ("prior", schema.PRIOR_SCALE)):
+        if out[k].dtype == torch.int16:  # int16 holds the uint16 code's bits: widen, mask, then scale
+            out[k] = (out[k].to(torch.int32) & 0xFFFF).to(torch.float32).div_(scale)
     for k in ("sky", "occ"):
-        if out[k].dtype == torch.bool:
-            out[k] = out[k].float()
+        m = out[k]
+        if m.dtype == torch.uint8:
+            shifts = torch.arange(7, -1, -1, dtype=torch.uint8, device=m.device)
+            bits = (m.unsqueeze(-1) >> shifts) & 1  # [..., nbytes, 8], MSB first as np.packbits
+            out[k] = bits.reshape(*m.shape[:-1], -1)[..., :h * w].reshape(*m.shape[:-1], h, w).to(torch.float32)
+        elif m.dtype == torch.bool:
+            out[k] = m.float()
     return out
 
 
@@ -620,8 +747,10 @@ class FramePairStream(IterableDataset):
                                f"{self.plan.num_workers}")
         return info.id, True
 
-    def _pairs(self, shards: Sequence[ShardInfo], worker: int, stats: StageStats) -> Iterator[tuple[FramePair, bool]]:
-        """Stages 6-8 for this worker: (FramePair, re-read?) pairs.
+    def _pairs(self, shards: Sequence[ShardInfo], worker: int, stats: StageStats,
+               decode=None) -> Iterator[tuple[object, bool]]:
+        """Stages 6-8 for this worker: (decoded sample, re-read?) pairs; ``decode(raw)`` returns the decoded
+        sample or raises (default ``decode_sample``: FramePairs).
 
         Evaluation: one pass in plan order.  Train: the first pass in plan
         order, then (only while the consumer still needs samples to fill the
@@ -642,9 +771,13 @@ class FramePairStream(IterableDataset):
             if cfg.train:
                 raws = shuffle_samples(raws, cfg.shuffle_buffer, random.Random(str(seed)))
             good = 0
-            for pair in DecodeSamples(stats)(raws):
+            guard = DecodeSamples(stats)
+            for raw in raws:
+                item = guard.guarded(decode or decode_sample, raw)
+                if item is None:
+                    continue
                 good += 1
-                yield pair, pass_index > 0
+                yield item, pass_index > 0
             if not cfg.train:
                 return
             if good == 0:
@@ -662,6 +795,9 @@ class FramePairStream(IterableDataset):
         stats = StageStats()
         jitter = cfg.jitter if (cfg.augment and cfg.train) else None
         aug_rng = np.random.default_rng(_worker_seed(cfg.seed, plan.epoch, plan.rank, worker, 2**31 - 1))
+        if cfg.compact:
+            yield from self._compact_batches(shards, worker, in_worker, quota, stats, jitter, aug_rng)
+            return
         batch: list[FramePair] = []
         made = 0
         for pair, repeated in self._pairs(shards, worker, stats):
@@ -676,6 +812,31 @@ class FramePairStream(IterableDataset):
                     return
         if batch and not cfg.train:
             yield self._emit(batch, stats, jitter, aug_rng, in_worker, cfg.compact)
+        elif stats.pending():
+            yield {STATS_ONLY: True, "stats": stats.take()}
+
+    def _compact_batches(self, shards, worker, in_worker, quota, stats, jitter, rng) -> Iterator[dict]:
+        asm = CompactBatchAssembler(self.cfg.batch_size, shared_memory=in_worker)
+        made = 0
+
+        def emit():
+            out = asm.take()
+            if jitter is not None:
+                _jitter_compact(out["images"], jitter, rng)
+            stats.add("samples", len(out["key"]))
+            out["stats"] = stats.take()
+            return out
+
+        for _, repeated in self._pairs(shards, worker, stats, decode=asm.add):
+            if repeated:
+                stats.add("repeated_samples")
+            if asm.full():
+                yield emit()
+                made += 1
+                if quota is not None and made >= quota:
+                    return
+        if len(asm) and not self.cfg.train:
+            yield emit()
         elif stats.pending():
             yield {STATS_ONLY: True, "stats": stats.take()}
 
@@ -694,6 +855,29 @@ class FramePairStream(IterableDataset):
 
 
 # ----------------------------------------------------------------------------- the loader
+
+
+def _keep_freed_memory() -> None:
+    """In a worker: let glibc's malloc keep freed blocks of up to 64 MB for reuse instead of unmapping them.
+
+    Every sample decodes into fresh arrays of a few to 17 MB (an 800x448 depth or prior plane is 17 MB
+    in float32 for the sample's 12 images); by default glibc serves those with mmap and returns them with
+    munmap, so each sample pays a page fault per 4 kB again (measured: about a third of a sample's decode
+    time on a VM).  Kept, the next sample reuses pages already mapped.  No-op where mallopt is missing.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+        libc.mallopt(M_MMAP_THRESHOLD, 64 << 20)
+        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+    except (OSError, AttributeError):
+        pass
+
+
+def _worker_init(_worker_id: int) -> None:
+    _keep_freed_memory()
 
 
 class StreamingLoader:
@@ -737,7 +921,7 @@ class StreamingLoader:
             cv2.setNumThreads(1)
         return DataLoader(
             FramePairStream(self.cfg, self.plan), batch_size=None, num_workers=nw,
-            persistent_workers=False, pin_memory=self.cfg.pin_memory,
+            persistent_workers=False, pin_memory=self.cfg.pin_memory, worker_init_fn=_worker_init if nw else None,
             prefetch_factor=self.cfg.prefetch_factor if nw > 0 else None,
         )
 

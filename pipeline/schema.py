@@ -45,6 +45,7 @@ import json
 import math
 import re
 import zlib
+import dataclasses
 from dataclasses import dataclass, field
 
 import cv2
@@ -322,9 +323,10 @@ def _unzstd(raw: dict, key: str, member: str, size: int | None = None) -> bytes:
 
 
 def unpack_depth_into(data: bytes, out: np.ndarray, key: str = "?", member: str = "depth") -> None:
-    """Decompressed depth member -> ``out`` float32 [H,W] metres (0 = none), written in place.
+    """Decompressed depth member -> ``out`` [H,W], written in place: float32 metres (0 = none), or, for a
+    uint16/int16 ``out``, the stored codes (metres x 256; int16 holds the uint16 bit pattern).
 
-    Bit-identical to schema 1's ``png.astype(np.float32) / 256`` (both divide a uint16 by 256 in float32).
+    float32 is bit-identical to schema 1's ``png.astype(np.float32) / 256`` (a uint16 over 256 in float32).
     """
     h, w = out.shape
     if len(data) % 6:
@@ -337,22 +339,38 @@ def unpack_depth_into(data: bytes, out: np.ndarray, key: str = "?", member: str 
         raise ShardSchemaError(key, member, f"points are not strictly increasing pixel indices inside the "
                                f"{h}x{w} image with non-zero values")
     out.fill(0)
-    out.reshape(-1)[idx] = np.divide(values, np.float32(DEPTH_SCALE), dtype=np.float32)
+    if out.dtype == np.float32:
+        out.reshape(-1)[idx] = np.divide(values, np.float32(DEPTH_SCALE), dtype=np.float32)
+    else:
+        out.view(np.uint16).reshape(-1)[idx] = values
 
 
 def unpack_prior_into(data: bytes, out: np.ndarray) -> None:
-    """Decompressed prior member (2*H*W bytes) -> ``out`` float32 [H,W] in [0, 1], written in place.
+    """Decompressed prior member (2*H*W bytes) -> ``out`` [H,W], written in place: float32 in [0, 1], or,
+    for a uint16/int16 ``out``, the stored codes (x 65535; int16 holds the uint16 bit pattern).
 
-    Bit-identical to schema 1's ``png.astype(np.float32) / 65535``.
+    float32 is bit-identical to schema 1's ``png.astype(np.float32) / 65535``.
     """
     h, w = out.shape
     planes = np.frombuffer(data, np.uint8).reshape(2, h, w)
     q = cv2.merge([planes[0], planes[1]]).view("<u2")[..., 0]  # interleave low/high bytes: uint16 [H,W]
-    np.divide(q, np.float32(PRIOR_SCALE), out=out, dtype=np.float32)
+    if out.dtype == np.float32:
+        np.divide(q, np.float32(PRIOR_SCALE), out=out, dtype=np.float32)
+    else:
+        np.copyto(out.view(np.uint16), q)
+
+
+def mask_bytes(h: int, w: int) -> int:
+    """Bytes of a packed-bit mask of H x W pixels."""
+    return -(-h * w // 8)
 
 
 def unpack_mask_into(data: bytes, out: np.ndarray) -> None:
-    """Decompressed mask member (ceil(H*W/8) bytes) -> ``out`` bool [H,W], written in place."""
+    """Decompressed mask member (``mask_bytes(H, W)`` bytes) -> ``out``, written in place: bool [H,W], or,
+    for a 1-D uint8 ``out`` of that many bytes, the packed bits as stored (row-major, MSB first)."""
+    if out.dtype == np.uint8 and out.ndim == 1:
+        np.copyto(out, np.frombuffer(data, np.uint8))
+        return
     h, w = out.shape
     bits = np.unpackbits(np.frombuffer(data, np.uint8), count=h * w)
     np.copyto(out, bits.view(bool).reshape(h, w))
@@ -371,22 +389,21 @@ def decode_image(buf: bytes, key: str, member: str) -> np.ndarray:
     return cv2.cvtColor(_decode_bgr(buf, key, member), cv2.COLOR_BGR2RGB)
 
 
-def _decode_images(raw: dict, key: str) -> np.ndarray:
-    """The G x N JPEGs -> uint8 [G,N,H,W,3] RGB, each converted straight into its slot (no stack copy)."""
-    images = None
+def _decode_images_into(raw: dict, key: str, out: np.ndarray) -> None:
+    """The G x N JPEGs -> ``out`` uint8 [G,N,H,W,3] RGB, each converted straight into its slot."""
     shapes = []
     for g in range(G):
         for n in range(N):
             m = image_member(g, n)
             bgr = _decode_bgr(_member(raw, key, m), key, m)
             shapes.append(bgr.shape)
-            if images is None:
-                images = np.empty((G, N, *bgr.shape), np.uint8)
-            if bgr.shape == images.shape[2:]:
-                cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=images[g, n])
+            if bgr.shape == out.shape[2:]:
+                cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out[g, n])
     if len(set(shapes)) != 1:
         raise ShardSchemaError(key, image_member(0, 0), f"images differ in shape: {sorted(set(shapes))}")
-    return images
+    if shapes[0] != out.shape[2:]:
+        raise ShardSchemaError(key, "json:image_size", f"{list(out.shape[2:4])} but images are "
+                               f"{shapes[0][0]}x{shapes[0][1]}")
 
 
 def sample_members(kinds) -> list[str]:
@@ -403,16 +420,31 @@ def sample_members(kinds) -> list[str]:
     return out + [CHECKSUM_MEMBER]
 
 
-def decode_sample(raw: dict) -> FramePair:
-    """{member: bytes} (as WebDataset yields it, ``__key__`` included) -> validated FramePair.
+@dataclass(frozen=True)
+class SampleHeader:
+    """A sample whose checksums and metadata passed (``decode_header``); no pixel decoded yet.
+
+    ``pair`` is the metadata as a FramePair whose pixel arrays are not there
+    (``images`` a read-only zero-stride stand-in of the right shape, the
+    optional kinds None); ``kinds`` the optional kinds the sample has.
+    """
+
+    key: str
+    pair: FramePair
+    kinds: frozenset
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return self.pair.image_size
+
+
+def decode_header(raw: dict) -> SampleHeader:
+    """{member: bytes} (as WebDataset yields it, ``__key__`` included) -> its checked ``SampleHeader``.
 
     First the CRC-32 of every member against the checksum member (a damaged
-    member raises ``ShardChecksumError`` before anything is decoded), then
-    explicit decoding per member: nothing is ever unpickled.  Each member is
-    decoded straight into its slot of the sample's arrays, and the arrays
-    decoded from uint16 members are valid by construction (a uint16 scaled by
-    a positive constant is finite and >= 0), so only the metadata goes through
-    the full ``validate``.
+    member raises ``ShardChecksumError`` before anything is parsed), then the
+    JSON: every field present and the metadata valid (``validate`` without the
+    pixel arrays).  Nothing is ever unpickled.
     """
     key = raw.get("__key__", "?")
     if CHECKSUM_MEMBER not in raw:  # schema 1 had no checksums: say which version it is, if it says
@@ -438,43 +470,88 @@ def decode_sample(raw: dict) -> FramePair:
                        "T_world_ego", "depth_range"):
         if field_name not in meta:
             raise ShardSchemaError(key, f"json:{field_name}", "field missing")
-    present = set(meta.get("members", []))
-    for m in sample_members(present)[:-1]:  # every member read below must have been checked
+    kinds = frozenset(meta.get("members", []))
+    for m in sample_members(kinds)[:-1]:  # every member read later must have been checked
         if m in raw and m not in listed:
             raise ShardChecksumError(key, m, f"not covered by {CHECKSUM_MEMBER}")
-    images = _decode_images(raw, key)
-    h, w = images.shape[2:4]
-
-    def planes(kind, member_fn, out_dtype, size, unpack):
-        if kind not in present:
-            return None
-        out = np.empty((G, N, h, w), out_dtype)
-        for g in range(G):
-            for n in range(N):
-                m = member_fn(g, n)
-                unpack(_unzstd(raw, key, m, size), out[g, n], m)
-        return out
-
-    depth = planes("depth", depth_member, np.float32, None, lambda d, o, m: unpack_depth_into(d, o, key, m))
-    prior = planes("prior", prior_member, np.float32, 2 * h * w, lambda d, o, m: unpack_prior_into(d, o))
-    mask_bytes = -(-h * w // 8)
-    sky = planes("sky", sky_member, bool, mask_bytes, lambda d, o, m: unpack_mask_into(d, o))
-    occ = None
-    if "occ" in present:
-        occ = np.empty((N, h, w), bool)
-        for n in range(N):
-            unpack_mask_into(_unzstd(raw, key, occ_member(n), mask_bytes), occ[n])
-    s = FramePair(
+    size = meta["image_size"]
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        raise ShardSchemaError(key, "json:image_size", f"{size!r} is not [H, W] in pixels")
+    stand_in = np.broadcast_to(np.zeros((), np.uint8), (G, N, size[0], size[1], 3))
+    pair = FramePair(
         key=key, dataset=meta["dataset"], scene=meta["scene"], timestamps=tuple(meta["timestamps"]),
-        cameras=tuple(meta["cameras"]), images=images,
+        cameras=tuple(meta["cameras"]), images=stand_in,
         K=np.asarray(meta["K"], dtype=np.float64), E=np.asarray(meta["E"], dtype=np.float64),
         T_world_ego=np.asarray(meta["T_world_ego"], dtype=np.float64), depth_range=tuple(meta["depth_range"]),
-        depth=depth, prior=prior, sky=sky, occ=occ, extra=meta.get("extra", {}),
+        extra=meta.get("extra", {}),
     )
-    if list(meta["image_size"]) != [h, w]:
-        raise ShardSchemaError(key, "json:image_size", f"{meta['image_size']} but images are {h}x{w}")
-    _validate(s, check_values=False)
-    return s
+    _validate(pair, check_values=False)
+    return SampleHeader(key, pair, kinds)
+
+
+@dataclass
+class SampleSlots:
+    """Where ``decode_pixels`` writes one sample (arrays the caller owns, e.g. views into a batch).
+
+    images  uint8 [G,N,H,W,3] RGB
+    depth   float32 [G,N,H,W] metres, or uint16/int16 [G,N,H,W] stored codes (metres x 256); None: skip
+    prior   float32 [G,N,H,W] in [0, 1], or uint16/int16 codes (x 65535); None: skip
+    sky     bool [G,N,H,W], or uint8 [G,N,mask_bytes(H, W)] packed bits as stored; None: skip
+    occ     bool [N,H,W], or uint8 [N,mask_bytes(H, W)]; None: skip
+    """
+
+    images: np.ndarray
+    depth: np.ndarray | None = None
+    prior: np.ndarray | None = None
+    sky: np.ndarray | None = None
+    occ: np.ndarray | None = None
+
+
+def decode_pixels(raw: dict, header: SampleHeader, slots: SampleSlots) -> None:
+    """Decode the JPEGs and the optional members the sample has (and ``slots`` asks for) into ``slots``.
+
+    The arrays decoded from uint16 members are valid by construction (a
+    uint16 scaled by a positive constant is finite and >= 0), so no per-pixel
+    validation is needed; sizes are checked against the JSON's image size.
+    """
+    key = header.key
+    h, w = header.image_size
+    _decode_images_into(raw, key, slots.images)
+    nb = mask_bytes(h, w)
+    for kind, member_fn, size, unpack in (
+            ("depth", depth_member, None, lambda d, o, m: unpack_depth_into(d, o, key, m)),
+            ("prior", prior_member, 2 * h * w, lambda d, o, m: unpack_prior_into(d, o)),
+            ("sky", sky_member, nb, lambda d, o, m: unpack_mask_into(d, o))):
+        out = getattr(slots, kind)
+        if kind in header.kinds and out is not None:
+            for g in range(G):
+                for n in range(N):
+                    m = member_fn(g, n)
+                    unpack(_unzstd(raw, key, m, size), out[g, n], m)
+    if "occ" in header.kinds and slots.occ is not None:
+        for n in range(N):
+            unpack_mask_into(_unzstd(raw, key, occ_member(n), nb), slots.occ[n])
+
+
+def decode_sample(raw: dict) -> FramePair:
+    """{member: bytes} (as WebDataset yields it, ``__key__`` included) -> validated FramePair.
+
+    ``decode_header`` (checksums first, then the metadata), then every member
+    decoded by its own explicit decoder straight into the sample's arrays
+    (``decode_pixels``): nothing is ever unpickled.
+    """
+    header = decode_header(raw)
+    h, w = header.image_size
+    k = header.kinds
+    slots = SampleSlots(
+        images=np.empty((G, N, h, w, 3), np.uint8),
+        depth=np.empty((G, N, h, w), np.float32) if "depth" in k else None,
+        prior=np.empty((G, N, h, w), np.float32) if "prior" in k else None,
+        sky=np.empty((G, N, h, w), bool) if "sky" in k else None,
+        occ=np.empty((N, h, w), bool) if "occ" in k else None)
+    decode_pixels(raw, header, slots)
+    return dataclasses.replace(header.pair, images=slots.images, depth=slots.depth, prior=slots.prior,
+                               sky=slots.sky, occ=slots.occ)
 
 
 # ----------------------------------------------------------------------------- validate

@@ -20,7 +20,8 @@ import torch
 import webdataset as wds
 
 from pipeline import loader as L
-from pipeline.schema import SCHEMA_VERSION, G, N, FramePair, add_checksums, decode_sample, encode_sample, image_member
+from pipeline.schema import (SCHEMA_VERSION, G, N, FramePair, add_checksums, decode_sample, encode_sample, image_member,
+                             pack_mask)
 
 H, W = 16, 24
 YAWS_DEG = (0.0, -55.0, -110.0, 180.0, 110.0, 55.0)  # clockwise ring seen from above
@@ -440,7 +441,11 @@ def test_compact_batches_convert_to_the_float_batch(tmp_path):
     base = dict(shards=str(tmp_path), batch_size=2, num_workers=1, train=False)
     full = run_epoch(L.LoaderConfig(**base, compact=False), 0, 1, 0, raw=True)[1]
     compact = run_epoch(L.LoaderConfig(**base), 0, 1, 0, raw=True)[1]  # compact is the default
-    assert compact[0]["images"].dtype == torch.uint8 and compact[0]["sky"].dtype == torch.bool
+    c0 = compact[0]
+    assert c0["images"].dtype == torch.uint8 and c0["images"].shape == (2, G, N, H, W, 3)
+    assert c0["depth"].dtype == c0["prior"].dtype == torch.int16 and c0["depth"].shape == (2, G, N, 1, H, W)
+    assert c0["sky"].dtype == torch.uint8 and c0["sky"].shape == (2, G, N, 1, H * W // 8)  # packed bits
+    assert c0["occ"].shape == (2, N, 1, H * W // 8)
     assert full[0]["images"].dtype == torch.float32
     for f, c in zip(full, compact):
         c = L.batch_to_device(c, "cpu")
@@ -460,11 +465,18 @@ def test_benchmark_quick_writes_the_expected_json(tmp_path):
     bench.main(["--quick", "--workers", "1", "--json", str(out), "--workdir", str(tmp_path / "work")])
     report = json.loads(out.read_text())
     assert report["config"]["workers"] == [1] and report["config"]["quick"] is True
-    for method in ("loader", "loader_compact", "per_file", "decode_jpeg", "decode_all"):
-        r = report["results"][method]["1"]
+    for method in ("loader", "loader_float", "per_file", "per_file_same", "decode_limit"):
+        r = report["loader"]["results"][method]["1"]
         assert r["samples"] == report["config"]["samples"]
         assert r["samples_per_s"] > 0 and r["images_per_s"] == pytest.approx(12 * r["samples_per_s"])
-    assert set(report["ratios"]["1"]) >= {"loader_vs_per_file", "loader_vs_decode_jpeg", "loader_vs_decode_all"}
+    assert set(report["loader"]["ratios"]["1"]) >= {"loader_vs_per_file", "loader_vs_decode_limit"}
+    # every member the trainer reads is in the measured shards, and the top-level keys are there
+    assert set(report["data"]["members"]) == {"json", "crc.json", "jpg", "depth", "prior", "sky", "occ"}
+    assert report["loader_vs_decode_limit"] == report["loader"]["ratios"]["1"]["loader_vs_decode_limit"]
+    assert report["loader_vs_per_file"] == report["loader"]["ratios"]["1"]["loader_vs_per_file"]
+    for kind in ("depth", "prior", "sky", "occ"):
+        assert report["members"][kind]["schema1_png"]["decode_ms"] > 0 and report["members"][kind]["schema2"]["bytes"] > 0
+    assert report["builder"]["ratios"]["1"]["builder_vs_encode_limit"] > 0
 
 
 def test_rank_and_world_size_default_to_torch_distributed(tmp_path, monkeypatch):
@@ -566,3 +578,52 @@ def test_deferred_zeros_only_for_kinds_no_sample_has():
     assert out["sky"][1].abs().sum() == 0 and out["has_sky"].tolist() == [True, False]
     full = L.materialize_deferred(out, pin=False)
     assert torch.equal(full["prior"], torch.zeros(2, G, N, 1, H, W))
+
+
+def _write_raw_shard(root: Path, samples: list[dict]) -> None:
+    """One shard of the given encoded samples + a manifest in the writer's format."""
+    root.mkdir(parents=True, exist_ok=True)
+    with wds.TarWriter(str(root / "shard-000000.tar")) as tw:
+        for s in samples:
+            tw.write(s)
+    data = (root / "shard-000000.tar").read_bytes()
+    keys = [s["__key__"] for s in samples]
+    manifest = {"manifest_version": 1, "schema_version": SCHEMA_VERSION, "source": {"name": "test", "version": "0"},
+                "build_args": {}, "samples_per_shard": len(keys), "shards_expected": 1, "samples_expected": len(keys),
+                "complete": True, "total_samples": len(keys),
+                "shards": [{"name": "shard-000000.tar", "samples": len(keys), "bytes": len(data), "keys": keys,
+                            "sha256": hashlib.sha256(data).hexdigest()}]}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_compact_slots_mixed_kinds_and_a_sample_failing_half_way(tmp_path):
+    """The compact assembler decodes into batch slots: a sample that fails after writing part of its slot
+    leaves nothing behind for the next one, and kinds that only later samples have are still exact."""
+    rng = np.random.default_rng(11)
+    a = make_pair("synthetic-m-0000", rng)  # every kind; its sky member will be of the wrong size
+    b = make_pair("synthetic-m-0001", rng, prior=False, sky=False, occ=False)
+    c = make_pair("synthetic-m-0002", rng, prior=False, sky=False, occ=False)
+    d = make_pair("synthetic-m-0003", rng, occ=False)
+    bad = encode_sample(a)
+    bad["f1.5.sky.zst"] = pack_mask(np.zeros((H, W + 8), bool))
+    samples = [add_checksums(bad)] + [encode_sample(p) for p in (b, c, d)]
+    _write_raw_shard(tmp_path / "one", samples)
+    # batch size 1: slot 0 takes a (fails after its images, depth and prior are written), then b
+    ld, batches, keys = run_epoch(L.LoaderConfig(str(tmp_path / "one"), batch_size=1, num_workers=1, train=False),
+                                  0, 1, 0, raw=True)
+    assert keys == [b.key, c.key, d.key] and ld.stats["bad_samples"] == 1
+    for batch, p in zip(batches, (b, c, d)):
+        ref = L.collate([decode_sample(encode_sample(p))], compact=True)
+        for k, v in ref.items():
+            assert (batch[k] == v) if k == "key" else torch.equal(batch[k], v), (p.key, k)
+    # batch size 2, [b, c] then [d]: kinds appear only in the last batch; and [c, d] mixes them in one batch
+    for order in ((b, c, d), (c, d, b)):
+        root = tmp_path / ("two-" + "".join(p.key[-1] for p in order))
+        _write_raw_shard(root, [encode_sample(p) for p in order])
+        _, batches, _ = run_epoch(L.LoaderConfig(str(root), batch_size=2, num_workers=1, train=False), 0, 1, 0,
+                                  raw=True)
+        for batch in batches:
+            pairs = {p.key: p for p in order}
+            ref = L.collate([decode_sample(encode_sample(pairs[k])) for k in batch["key"]], compact=True)
+            for k, v in ref.items():
+                assert (batch[k] == v) if k == "key" else torch.equal(batch[k], v), (batch["key"], k)
