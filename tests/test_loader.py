@@ -627,3 +627,18 @@ def test_compact_slots_mixed_kinds_and_a_sample_failing_half_way(tmp_path):
             ref = L.collate([decode_sample(encode_sample(pairs[k])) for k in batch["key"]], compact=True)
             for k, v in ref.items():
                 assert (batch[k] == v) if k == "key" else torch.equal(batch[k], v), (batch["key"], k)
+
+
+def test_shards_of_an_older_schema_are_refused_with_the_rebuild_command(tmp_path):
+    from pipeline.sources.synthetic import SyntheticWorld
+    from pipeline.writer import ManifestError, write_shards
+    write_shards(SyntheticWorld(scenes=1, frames_per_scene=2, height=32, width=64, seed=2), tmp_path, samples_per_shard=1,
+                 progress=False)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    m["schema_version"] = 1
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ManifestError) as e:
+        L.build_loader(L.LoaderConfig(str(tmp_path), num_workers=0))
+    assert str(tmp_path / "manifest.json") in str(e.value) and "schema_version 1" in str(e.value)
+    assert (f"python jobs/build_shards.py synthetic --out {tmp_path} --scenes 1 --frames-per-scene 2 --height 32 "
+            f"--width 64 --seed 2 --split train --samples-per-shard 1 --replace-older-schema") in str(e.value)
