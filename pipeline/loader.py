@@ -22,10 +22,13 @@ worker process (``FramePairStream``, a torch IterableDataset):
                            unpickled (WebDataset's default decoders are not used); a sample that
                            fails (damaged bytes, decoding, validation) is logged naming its shard
                            and key, counted, and skipped, never fatal
-  9. ``collate``           FramePairs -> the batch dict of docs/ARCHITECTURE.md, built
-                           directly in shared memory so the main process receives tensors;
-                           a kind (depth/prior/sky/occ) that no sample of the batch has is sent
-                           as ``DeferredZeros`` and made (zeros) by ``StreamingLoader`` instead
+  9. ``CompactBatchAssembler`` (the default, compact batches) decodes each sample straight into
+                           its slot of the batch's shared-memory tensors, in the shards' own
+                           codes; ``collate`` (``compact=False``) turns FramePairs into the float
+                           batch of docs/ARCHITECTURE.md in shared memory.  Either way the main
+                           process receives tensors, and a kind (depth/prior/sky/occ) that no
+                           sample of the batch has is sent as ``DeferredZeros`` and made (zeros)
+                           by ``StreamingLoader`` instead
  10. ``ColorJitter``       optional photometric augmentation (pipeline/augment.py), images only
 
 Batching happens in the workers (9-10); the main process only forwards
