@@ -3,32 +3,41 @@
 The pipeline, as named stages (each a small function or class, testable alone):
 
 main process, per epoch (``EpochPlan``, pure and deterministic):
-  1. ``read_shard_list``   manifest.json (or explicit (path, samples) pairs) -> [ShardInfo]
+  1. ``read_shard_list``   manifest.json of a folder, ``s3://`` or ``https://`` prefix (or explicit
+                           (path, samples) pairs) -> [ShardInfo]
   2. ``shuffle_shards``    permutation seeded by (seed, epoch), identical on every rank
   3. ``split_by_rank``     shards[rank::world_size]
   4. ``split_by_worker``   rank_shards[worker::num_workers]
   5. ``batch_quotas``      how many batches each worker of each rank yields (train mode)
 
 worker process (``FramePairStream``, a torch IterableDataset):
-  6. ``TarToSamples``      ``wds.tarfile_samples`` shard by shard; read errors (truncated
-                           or corrupt tar) are logged and counted, never fatal; a shard that
+  6. ``TarToSamples``      each shard streamed (``pipeline.storage.open_stream``: a local file,
+                           or a remote object read with resumed range requests and an optional
+                           local cache) and split into samples; a broken shard (truncated, corrupt,
+                           gone) is ONE read error, logged and counted, never fatal; a shard that
                            yields fewer samples than its manifest entry is counted too
   7. ``shuffle_samples``   seeded sample shuffle buffer (raw bytes, before decoding)
-  8. ``DecodeSamples``     ``pipeline.schema.decode_sample`` per sample: explicit per-member
-                           decoding, nothing is ever unpickled (WebDataset's default decoders
-                           are not used); a sample that fails decoding or validation is
-                           logged and counted, never fatal
-  9. ``collate``           FramePairs -> the batch dict of docs/ARCHITECTURE.md, built
-                           directly in shared memory so the main process receives tensors;
-                           a kind (depth/prior/sky/occ) that no sample of the batch has is sent
-                           as ``DeferredZeros`` and made (zeros) by ``StreamingLoader`` instead
+  8. ``DecodeSamples``     ``pipeline.schema.decode_sample`` per sample: every member's CRC-32
+                           checked first, then explicit per-member decoding, nothing is ever
+                           unpickled (WebDataset's default decoders are not used); a sample that
+                           fails (damaged bytes, decoding, validation) is logged naming its shard
+                           and key, counted, and skipped, never fatal
+  9. ``CompactBatchAssembler`` (the default, compact batches) decodes each sample straight into
+                           its slot of the batch's shared-memory tensors, in the shards' own
+                           codes; ``collate`` (``compact=False``) turns FramePairs into the float
+                           batch of docs/ARCHITECTURE.md in shared memory.  Either way the main
+                           process receives tensors, and a kind (depth/prior/sky/occ) that no
+                           sample of the batch has is sent as ``DeferredZeros`` and made (zeros)
+                           by ``StreamingLoader`` instead
  10. ``ColorJitter``       optional photometric augmentation (pipeline/augment.py), images only
 
 Batching happens in the workers (9-10); the main process only forwards
-batches and adds up their ``stats``.  ``LoaderConfig.compact`` ships images
-as uint8 channels-last and masks as bool (a quarter of the bytes); the
-consumer calls ``to_float_batch`` on the device (jobs/benchmark_data.py
-measures both).
+batches and adds up their ``stats``.  By default (``LoaderConfig.compact``)
+batches carry images as uint8 channels-last and masks as bool (a quarter of
+their bytes through shared memory and to the GPU); the consumer calls
+``batch_to_device`` (a non-blocking copy, then ``to_float_batch`` on the
+device), which gives the float batch of docs/ARCHITECTURE.md
+(jobs/benchmark_data.py measures both forms).
 
 Equal batches on every rank (train mode)
 ----------------------------------------
@@ -76,18 +85,21 @@ import torch
 import webdataset as wds
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from pipeline import schema, storage
 from pipeline.augment import ColorJitter
-from pipeline.schema import G, N, FramePair, ShardSchemaError, decode_sample
-from pipeline.writer import read_manifest
+from pipeline.schema import (G, N, OPTIONAL_KINDS, FramePair, SampleSlots, ShardChecksumError, ShardSchemaError,
+                             decode_header, decode_pixels, decode_sample, mask_bytes)
+from pipeline.writer import ShardReadError, group_samples, iter_tar_stream, read_manifest
 
 log = logging.getLogger(__name__)
 
 STAT_KEYS = (
     "samples",           # samples decoded and delivered in batches
-    "read_errors",       # exceptions while opening/reading a tar (truncated, corrupt, missing file)
+    "read_errors",       # shards that could not be read to the end (truncated, corrupt, missing), one each
     "short_shards",      # shards that yielded fewer samples than their manifest entry
     "missing_samples",   # samples a short shard did not yield (manifest count - samples found)
-    "bad_samples",       # samples that failed decoding or validation (skipped)
+    "bad_samples",       # samples skipped: damaged bytes, failed decoding or validation
+    "corrupt_samples",   # of those, samples whose bytes fail their build-time CRC-32 (storage corruption)
     "repeated_samples",  # samples re-read to fill a worker's quota after skips (train mode)
 )
 STATS_ONLY = "__stats_only__"  # marks a worker's final message that carries counters but no batch
@@ -100,7 +112,8 @@ STATS_ONLY = "__stats_only__"  # marks a worker's final message that carries cou
 class LoaderConfig:
     """How to stream one shard set.
 
-    shards          shard directory with manifest.json, or a list of (tar path, sample count)
+    shards          shard set with manifest.json: a folder, ``s3://bucket/prefix`` or ``https://host/prefix``
+                    (pipeline/storage.py), or a list of (tar path or URL, sample count)
     batch_size      samples per batch per rank (B)
     num_workers     DataLoader worker processes per rank (0 = decode in the calling process)
     seed            seeds shard order, sample shuffle and augmentation, together with the epoch
@@ -112,10 +125,13 @@ class LoaderConfig:
     jitter          colour-jitter ranges used when augment is on
     prefetch_factor batches each worker prepares ahead (ignored with num_workers=0)
     pin_memory      pin batches in page-locked memory (for fast host-to-GPU copies)
-    compact         batches carry images as uint8 [0,255] channels-last [B,G,N,H,W,3] (as
-                    decoded) and sky/occ as bool: a quarter of the bytes between processes
-                    and to the GPU, no layout pass on the CPU; call ``to_float_batch`` on the
-                    device to get the documented float32 batch
+    compact         (default) batches carry images as uint8 [0,255] channels-last [B,G,N,H,W,3]
+                    (as decoded) and sky/occ as bool: a quarter of their bytes between
+                    processes and to the GPU, no layout pass on the CPU; ``batch_to_device``
+                    gives the documented float32 batch on the device.  False: float32 batches
+                    straight from the workers
+    cache_dir       remote shards (s3://, https://) are also kept here, named by their sha256,
+                    and read from here once complete (None: streamed every epoch)
     """
 
     shards: str | Sequence[tuple[str, int]]
@@ -128,7 +144,8 @@ class LoaderConfig:
     jitter: ColorJitter = field(default_factory=ColorJitter)
     prefetch_factor: int = 2
     pin_memory: bool = False
-    compact: bool = False
+    compact: bool = True
+    cache_dir: str | None = None
 
     def __post_init__(self):
         if int(self.batch_size) < 1:
@@ -148,28 +165,32 @@ class LoaderConfig:
 
 @dataclass(frozen=True)
 class ShardInfo:
-    """One tar shard: its path and the number of samples the manifest promises."""
+    """One tar shard: its path or URL, the number of samples the manifest promises, its sha256 (if known)."""
 
     path: str
     samples: int
+    sha256: str | None = None
 
 
 def read_shard_list(shards: str | Path | Sequence[tuple[str, int]]) -> list[ShardInfo]:
     """Stage 1: the shard list, in manifest order.
 
-    ``shards`` is a shard-set directory (its ``manifest.json`` is read and
-    checked by ``pipeline.writer.read_manifest``; an incomplete build is
-    refused), or a list of (tar path, sample count).
+    ``shards`` is a shard set (a folder, or an ``s3://`` / ``https://`` prefix:
+    its ``manifest.json`` is read from the same place and checked by
+    ``pipeline.writer.read_manifest``; an incomplete build is refused), or a
+    list of (tar path or URL, sample count).
     """
     if isinstance(shards, (str, Path)):
-        manifest = read_manifest(shards)  # raises ManifestError naming the file and field
+        where = str(shards)
+        manifest = read_manifest(where)  # raises ManifestError naming the file and field
+        path = storage.join(where, "manifest.json")
         if not manifest["complete"]:
-            raise ValueError(f"{Path(shards) / 'manifest.json'}: incomplete build ({len(manifest['shards'])} of "
+            raise ValueError(f"{path}: incomplete build ({len(manifest['shards'])} of "
                              f"{manifest['shards_expected']} shards); finish it with jobs/build_shards.py "
                              "before training on it")
         if not manifest["shards"]:
-            raise ValueError(f"{Path(shards) / 'manifest.json'}: the shard set lists no shards")
-        out = [ShardInfo(str(Path(shards) / e["name"]), int(e["samples"])) for e in manifest["shards"]]
+            raise ValueError(f"{path}: the shard set lists no shards")
+        out = [ShardInfo(storage.join(where, e["name"]), int(e["samples"]), e["sha256"]) for e in manifest["shards"]]
     else:
         out = []
         for i, item in enumerate(shards):
@@ -305,25 +326,43 @@ class StageStats:
 class TarToSamples:
     """Stage 6: shard infos -> raw samples ``{"__key__", "__url__", member: bytes}``.
 
-    Reads each shard with ``wds.tarfile_samples`` and a handler that logs and
-    counts every exception (a truncated or corrupt tar, an unreadable member)
-    and carries on.  After each shard it compares the samples found with the
-    manifest count: tar streams that end cleanly at a member boundary look
-    complete to ``tarfile``, so this is what catches a shard cut short there.
+    Streams each shard (``pipeline.storage.open_stream``: a local file, or a
+    remote object whose broken reads are resumed, cached in ``cache_dir`` when
+    given) through ``pipeline.writer.iter_tar_stream``.  A shard that cannot be
+    opened (missing file or object) or read to its end (truncated, corrupt) is
+    one read error, logged with its path, and the stream moves on to the next
+    shard; the sample being read when it broke is still passed on (decoding
+    decides whether it is whole).  After each shard the samples found are
+    compared with the manifest count: tar streams that end cleanly at a member
+    boundary look complete to ``tarfile``, so this is what catches a shard cut
+    short there.
     """
 
-    def __init__(self, stats: StageStats):
+    def __init__(self, stats: StageStats, cache_dir: str | None = None):
         self.stats = stats
+        self.cache_dir = cache_dir
 
-    def _handler(self, exn: BaseException) -> bool:
-        self.stats.add("read_errors")
-        log.warning("skipping unreadable tar data: %s: %s", type(exn).__name__, exn)
-        return True  # continue with the next member / shard
+    def _samples(self, shard: ShardInfo) -> Iterator[dict]:
+        try:
+            stream = storage.open_stream(shard.path, sha256=shard.sha256, cache_dir=self.cache_dir)
+        except OSError as e:
+            self.stats.add("read_errors")
+            log.warning("%s: cannot open the shard (%s: %s); skipping it", shard.path, type(e).__name__, e)
+            return
+        try:
+            for raw in group_samples(iter_tar_stream(stream, shard.path), shard.path):
+                raw["__url__"] = shard.path
+                yield raw
+        except ShardReadError as e:
+            self.stats.add("read_errors")
+            log.warning("skipping the rest of the shard: %s", e)
+        finally:
+            stream.close()
 
     def __call__(self, shards: Iterator[ShardInfo]) -> Iterator[dict]:
         for shard in shards:
             found = 0
-            for raw in wds.tarfile_samples([{"url": shard.path}], handler=self._handler):
+            for raw in self._samples(shard):
                 found += 1
                 yield raw
             if found < shard.samples:
@@ -355,15 +394,96 @@ class DecodeSamples:
 
     def __call__(self, raws: Iterator[dict]) -> Iterator[FramePair]:
         for raw in raws:
-            try:
-                yield decode_sample(raw)
-            except ShardSchemaError as e:
-                self.stats.add("bad_samples")
-                log.warning("skipping sample from %s: %s", raw.get("__url__", "?"), e)
-            except Exception as e:  # a decoder bug or odd bytes must not kill the epoch either
-                self.stats.add("bad_samples")
-                log.warning("skipping sample %r from %s: %s: %s", raw.get("__key__", "?"), raw.get("__url__", "?"),
-                            type(e).__name__, e)
+            pair = self.guarded(decode_sample, raw)
+            if pair is not None:
+                yield pair
+
+    def guarded(self, decode, raw: dict):
+        """``decode(raw)``, or None after logging and counting why the sample is skipped."""
+        try:
+            return decode(raw)
+        except ShardChecksumError as e:
+            self.stats.add("bad_samples")
+            self.stats.add("corrupt_samples")
+            log.warning("skipping damaged sample of shard %s: %s", raw.get("__url__", "?"), e)
+        except ShardSchemaError as e:
+            self.stats.add("bad_samples")
+            log.warning("skipping sample of shard %s: %s", raw.get("__url__", "?"), e)
+        except Exception as e:  # a decoder bug or odd bytes must not kill the epoch either
+            self.stats.add("bad_samples")
+            log.warning("skipping sample %r from %s: %s: %s", raw.get("__key__", "?"), raw.get("__url__", "?"),
+                        type(e).__name__, e)
+        return None
+
+
+class CompactBatchAssembler:
+    """Stages 8-9 for compact batches: each sample decoded straight into its slot of the batch's tensors.
+
+    ``add(raw)`` checks the sample (``schema.decode_header``: checksums, then
+    metadata) and decodes its members (``schema.decode_pixels``) directly into
+    slot ``i`` of tensors that live in shared memory in a worker: no per-sample
+    arrays, no copy into the batch (each new page of shared memory costs as
+    much as decoding into it, so it is written once).  The compact forms are
+    the shard's own codes: uint8 RGB, int16 bit patterns of the uint16 depth
+    and prior codes, packed mask bits.  A sample that fails raises (the
+    caller counts it) and leaves its slot to the next sample, which overwrites
+    it whole.  Kinds that no sample of the batch has stay ``DeferredZeros``.
+    """
+
+    def __init__(self, batch_size: int, shared_memory: bool):
+        self.b = batch_size
+        self.shared = shared_memory
+        self._reset()
+
+    def _reset(self) -> None:
+        self.out: dict | None = None
+        self.hw: tuple[int, int] | None = None
+        self.keys: list[str] = []
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def add(self, raw: dict) -> bool:
+        header = decode_header(raw)
+        h, w = header.image_size
+        if self.out is None:
+            self.hw = (h, w)
+            self.out = _batch_tensors(self.b, h, w, True, set(header.kinds), self.shared)
+        elif (h, w) != self.hw:
+            raise ShardSchemaError(header.key, "images", f"size {(h, w)} differs from {self.hw} of "
+                                   f"{self.keys[0]!r} in the same batch")
+        out, i = self.out, len(self.keys)
+        for kind in OPTIONAL_KINDS:
+            t = out[kind]
+            if kind in header.kinds and isinstance(t, DeferredZeros):  # the first of the batch to have it
+                out[kind] = t = _allocate({kind: (t.shape, t.dtype)}, self.shared)[kind]
+            if kind not in header.kinds and not isinstance(t, DeferredZeros):
+                t[i].zero_()  # the slot may hold a sample that failed half-way
+        view = {k: out[k][i].numpy()[:, :, 0] if k != "occ" else out[k][i].numpy()[:, 0]
+                for k in OPTIONAL_KINDS if k in header.kinds}
+        decode_pixels(raw, header, SampleSlots(images=out["images"][i].numpy(), **view))
+        p = header.pair
+        out["K"][i].copy_(torch.from_numpy(p.K))
+        out["E"][i].copy_(torch.from_numpy(p.E))
+        out["T_world_ego"][i].copy_(torch.from_numpy(p.T_world_ego))
+        out["depth_range"][i] = torch.tensor([float(v) for v in p.depth_range])
+        for kind in OPTIONAL_KINDS:
+            out[f"has_{kind}"][i] = kind in header.kinds
+        self.keys.append(header.key)
+        return True
+
+    def full(self) -> bool:
+        return len(self.keys) == self.b
+
+    def take(self) -> dict:
+        """The batch so far (a partial one as views of its first samples); the assembler starts a new one."""
+        n, out = len(self.keys), self.out
+        if n < self.b:
+            out = {k: (v[:n] if torch.is_tensor(v) else DeferredZeros((n, *v.shape[1:]), v.dtype))
+                   for k, v in out.items()}
+        out["key"] = self.keys
+        self._reset()
+        return out
 
 
 # ----------------------------------------------------------------------------- stage 9: collate
@@ -434,7 +554,8 @@ class DeferredZeros:
         """The zero tensor ``shape`` ``dtype`` (page-locked when ``pin``, like the rest of a pinned batch)."""
         if pin:
             return torch.zeros(self.shape, dtype=self.dtype, pin_memory=True)
-        np_dtype = {torch.float32: np.float32, torch.bool: np.bool_}[self.dtype]
+        np_dtype = {torch.float32: np.float32, torch.bool: np.bool_, torch.int16: np.int16,
+                    torch.uint8: np.uint8}[self.dtype]
         return torch.from_numpy(np.zeros(self.shape, dtype=np_dtype))
 
 
@@ -475,22 +596,9 @@ def _collate(pairs: Sequence[FramePair], shared_memory: bool, compact: bool, def
         if p.image_size != (h, w):
             raise ShardSchemaError(p.key, "images", f"size {p.image_size} differs from {(h, w)} of "
                                    f"{pairs[0].key!r} in the same batch")
-    f32, mask = torch.float32, (torch.bool if compact else torch.float32)
-    kinds = {"depth": ((G, N, 1, h, w), f32), "prior": ((G, N, 1, h, w), f32), "sky": ((G, N, 1, h, w), mask),
-             "occ": ((N, 1, h, w), mask)}
-    image_spec = ((b, G, N, h, w, 3), torch.uint8) if compact else ((b, G, N, 3, h, w), f32)
-    specs = {"images": image_spec, "K": ((b, G, N, 3, 3), f32),
-             "E": ((b, N, 4, 4), f32), "T_world_ego": ((b, G, 4, 4), f32), "depth_range": ((b, 2), f32)}
-    deferred = {}
-    for kind, (shape, dt) in kinds.items():
-        if defer_absent and all(getattr(p, kind) is None for p in pairs):
-            deferred[kind] = DeferredZeros((b, *shape), dt)
-        else:
-            specs[kind] = ((b, *shape), dt)
-        specs[f"has_{kind}"] = ((b,), torch.bool)
-    made = _allocate(specs, shared_memory)
-    order = ["images", "K", "E", "T_world_ego", "depth_range"] + [k for kind in kinds for k in (kind, f"has_{kind}")]
-    out = {k: made[k] if k in made else deferred[k] for k in order}  # the key order collate always had
+    kinds = _kind_specs(h, w, compact)
+    present = {kind for kind in kinds if any(getattr(p, kind) is not None for p in pairs)}
+    out = _batch_tensors(b, h, w, compact, present if defer_absent else set(kinds), shared_memory)
     images = out["images"]
     for i, p in enumerate(pairs):
         if compact:
@@ -507,29 +615,103 @@ def _collate(pairs: Sequence[FramePair], shared_memory: bool, compact: bool, def
         for kind, (shape, _) in kinds.items():
             arr = getattr(p, kind)
             if arr is not None:  # absent: stays zero, has_<kind> stays False
+                if compact:
+                    arr = _compact_codes(kind, arr)
                 out[kind][i].copy_(torch.from_numpy(np.ascontiguousarray(arr)).reshape(shape))
                 out[f"has_{kind}"][i] = True
     out["key"] = [p.key for p in pairs]
     return out
 
 
+def _kind_specs(h: int, w: int, compact: bool) -> dict[str, tuple[tuple[int, ...], torch.dtype]]:
+    """Per optional kind: (shape of one sample, dtype) in the float or the compact batch."""
+    if not compact:
+        f32 = torch.float32
+        return {"depth": ((G, N, 1, h, w), f32), "prior": ((G, N, 1, h, w), f32), "sky": ((G, N, 1, h, w), f32),
+                "occ": ((N, 1, h, w), f32)}
+    nb = mask_bytes(h, w)
+    return {"depth": ((G, N, 1, h, w), torch.int16), "prior": ((G, N, 1, h, w), torch.int16),
+            "sky": ((G, N, 1, nb), torch.uint8), "occ": ((N, 1, nb), torch.uint8)}
+
+
+def _batch_tensors(b: int, h: int, w: int, compact: bool, kinds: set, shared: bool) -> dict:
+    """The tensors of a batch of ``b`` samples, zero-filled (one shared-memory block with ``shared``); the
+    optional kinds not in ``kinds`` are ``DeferredZeros``.  In the key order batches always had."""
+    f32 = torch.float32
+    image_spec = ((b, G, N, h, w, 3), torch.uint8) if compact else ((b, G, N, 3, h, w), f32)
+    specs = {"images": image_spec, "K": ((b, G, N, 3, 3), f32),
+             "E": ((b, N, 4, 4), f32), "T_world_ego": ((b, G, 4, 4), f32), "depth_range": ((b, 2), f32)}
+    deferred = {}
+    for kind, (shape, dt) in _kind_specs(h, w, compact).items():
+        if kind in kinds:
+            specs[kind] = ((b, *shape), dt)
+        else:
+            deferred[kind] = DeferredZeros((b, *shape), dt)
+        specs[f"has_{kind}"] = ((b,), torch.bool)
+    made = _allocate(specs, shared)
+    order = ["images", "K", "E", "T_world_ego", "depth_range"] + [k for kind in OPTIONAL_KINDS
+                                                                  for k in (kind, f"has_{kind}")]
+    return {k: made[k] if k in made else deferred[k] for k in order}
+
+
+def _compact_codes(kind: str, arr: np.ndarray) -> np.ndarray:
+    """A FramePair's float depth/prior or bool mask -> its compact batch form (the shard's stored codes).
+
+    depth/prior: the uint16 codes (``schema.encode_depth`` / ``encode_prior``) as int16 bit patterns;
+    masks: ``np.packbits`` of each image, row-major.
+    """
+    if kind == "depth":
+        return schema.encode_depth(arr).view(np.int16)
+    if kind == "prior":
+        return schema.encode_prior(arr).view(np.int16)
+    lead = arr.shape[:-2]
+    flat = np.asarray(arr, dtype=bool).reshape(-1, arr.shape[-2] * arr.shape[-1])
+    return np.packbits(flat, axis=1).reshape(*lead, -1)
+
+
 def to_float_batch(batch: dict) -> dict:
     """A ``compact`` batch -> the documented float32 batch, on whatever device it is (no-op if already float).
 
     images uint8 [B,G,N,H,W,3] in [0,255] -> float32 [B,G,N,3,H,W] in [0,1];
-    sky/occ bool -> float32 {0,1}.  Returns a new dict.
+    depth/prior int16 [...,1,H,W] (uint16 codes) -> float32 codes / 256 (metres) and / 65535, exactly the
+    values ``schema.decode_sample`` gives; sky/occ uint8 [...,1,ceil(H*W/8)] packed bits -> float32 {0,1}
+    [...,1,H,W] (bool masks, as older compact batches had, -> float32 too).  Returns a new dict.
     """
     out = dict(batch)
-    if out["images"].dtype == torch.uint8:
-        x = out["images"]
+    x = out["images"]
+    if x.dtype == torch.uint8:
         if x.ndim != 6 or x.shape[-1] != 3:
             raise ValueError(f"compact images must be uint8 [B,G,N,H,W,3], got {tuple(x.shape)}")
+        h, w = x.shape[3], x.shape[4]
         out["images"] = x.permute(0, 1, 2, 5, 3, 4).to(torch.float32, memory_format=torch.contiguous_format)
         out["images"].div_(255.0)
+    else:
+        h, w = x.shape[-2], x.shape[-1]
+    for k, scale in (("depth", schema.DEPTH_SCALE), ("prior", schema.PRIOR_SCALE)):
+        if out[k].dtype == torch.int16:  # int16 holds the uint16 code's bits: widen, mask, then scale
+            out[k] = (out[k].to(torch.int32) & 0xFFFF).to(torch.float32).div_(scale)
     for k in ("sky", "occ"):
-        if out[k].dtype == torch.bool:
-            out[k] = out[k].float()
+        m = out[k]
+        if m.dtype == torch.uint8:
+            shifts = torch.arange(7, -1, -1, dtype=torch.uint8, device=m.device)
+            bits = (m.unsqueeze(-1) >> shifts) & 1  # [..., nbytes, 8], MSB first as np.packbits
+            out[k] = bits.reshape(*m.shape[:-1], -1)[..., :h * w].reshape(*m.shape[:-1], h, w).to(torch.float32)
+        elif m.dtype == torch.bool:
+            out[k] = m.float()
     return out
+
+
+def batch_to_device(batch: dict, device: torch.device | str) -> dict:
+    """A loader batch -> the float32 batch of docs/ARCHITECTURE.md on ``device``; the one place it happens.
+
+    Every tensor is copied with ``non_blocking=True`` (from page-locked memory
+    on CUDA the copy overlaps with host work; CUDA's stream order makes later
+    kernels wait for it), then a compact batch is converted on the device
+    (``to_float_batch``): uint8 images and bool masks cross the bus, not
+    float32.  Non-tensor entries (``key``, ``stats``) are passed through.
+    """
+    moved = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+    return to_float_batch(moved)
 
 
 def _jitter_compact(images: torch.Tensor, jitter: ColorJitter, rng: np.random.Generator) -> None:
@@ -568,8 +750,10 @@ class FramePairStream(IterableDataset):
                                f"{self.plan.num_workers}")
         return info.id, True
 
-    def _pairs(self, shards: Sequence[ShardInfo], worker: int, stats: StageStats) -> Iterator[tuple[FramePair, bool]]:
-        """Stages 6-8 for this worker: (FramePair, re-read?) pairs.
+    def _pairs(self, shards: Sequence[ShardInfo], worker: int, stats: StageStats,
+               decode=None) -> Iterator[tuple[object, bool]]:
+        """Stages 6-8 for this worker: (decoded sample, re-read?) pairs; ``decode(raw)`` returns the decoded
+        sample or raises (default ``decode_sample``: FramePairs).
 
         Evaluation: one pass in plan order.  Train: the first pass in plan
         order, then (only while the consumer still needs samples to fill the
@@ -586,13 +770,17 @@ class FramePairStream(IterableDataset):
                 order = [shards[i] for i in np.random.default_rng(seed).permutation(len(shards))]
                 log.warning("rank %d worker %d: re-reading its shards (pass %d) to fill its quota of %d batches "
                             "after skipped samples", plan.rank, worker, pass_index + 1, plan.quotas[worker])
-            raws = TarToSamples(stats)(iter(order))
+            raws = TarToSamples(stats, cfg.cache_dir)(iter(order))
             if cfg.train:
                 raws = shuffle_samples(raws, cfg.shuffle_buffer, random.Random(str(seed)))
             good = 0
-            for pair in DecodeSamples(stats)(raws):
+            guard = DecodeSamples(stats)
+            for raw in raws:
+                item = guard.guarded(decode or decode_sample, raw)
+                if item is None:
+                    continue
                 good += 1
-                yield pair, pass_index > 0
+                yield item, pass_index > 0
             if not cfg.train:
                 return
             if good == 0:
@@ -610,6 +798,9 @@ class FramePairStream(IterableDataset):
         stats = StageStats()
         jitter = cfg.jitter if (cfg.augment and cfg.train) else None
         aug_rng = np.random.default_rng(_worker_seed(cfg.seed, plan.epoch, plan.rank, worker, 2**31 - 1))
+        if cfg.compact:
+            yield from self._compact_batches(shards, worker, in_worker, quota, stats, jitter, aug_rng)
+            return
         batch: list[FramePair] = []
         made = 0
         for pair, repeated in self._pairs(shards, worker, stats):
@@ -624,6 +815,31 @@ class FramePairStream(IterableDataset):
                     return
         if batch and not cfg.train:
             yield self._emit(batch, stats, jitter, aug_rng, in_worker, cfg.compact)
+        elif stats.pending():
+            yield {STATS_ONLY: True, "stats": stats.take()}
+
+    def _compact_batches(self, shards, worker, in_worker, quota, stats, jitter, rng) -> Iterator[dict]:
+        asm = CompactBatchAssembler(self.cfg.batch_size, shared_memory=in_worker)
+        made = 0
+
+        def emit():
+            out = asm.take()
+            if jitter is not None:
+                _jitter_compact(out["images"], jitter, rng)
+            stats.add("samples", len(out["key"]))
+            out["stats"] = stats.take()
+            return out
+
+        for _, repeated in self._pairs(shards, worker, stats, decode=asm.add):
+            if repeated:
+                stats.add("repeated_samples")
+            if asm.full():
+                yield emit()
+                made += 1
+                if quota is not None and made >= quota:
+                    return
+        if len(asm) and not self.cfg.train:
+            yield emit()
         elif stats.pending():
             yield {STATS_ONLY: True, "stats": stats.take()}
 
@@ -642,6 +858,29 @@ class FramePairStream(IterableDataset):
 
 
 # ----------------------------------------------------------------------------- the loader
+
+
+def _keep_freed_memory() -> None:
+    """In a worker: let glibc's malloc keep freed blocks of up to 64 MB for reuse instead of unmapping them.
+
+    Every sample decodes into fresh arrays of a few to 17 MB (an 800x448 depth or prior plane is 17 MB
+    in float32 for the sample's 12 images); by default glibc serves those with mmap and returns them with
+    munmap, so each sample pays a page fault per 4 kB again (measured: about a third of a sample's decode
+    time on a VM).  Kept, the next sample reuses pages already mapped.  No-op where mallopt is missing.
+    """
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None)
+        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+        libc.mallopt(M_MMAP_THRESHOLD, 64 << 20)
+        libc.mallopt(M_TRIM_THRESHOLD, 1 << 30)
+    except (OSError, AttributeError):
+        pass
+
+
+def _worker_init(_worker_id: int) -> None:
+    _keep_freed_memory()
 
 
 class StreamingLoader:
@@ -685,7 +924,7 @@ class StreamingLoader:
             cv2.setNumThreads(1)
         return DataLoader(
             FramePairStream(self.cfg, self.plan), batch_size=None, num_workers=nw,
-            persistent_workers=False, pin_memory=self.cfg.pin_memory,
+            persistent_workers=False, pin_memory=self.cfg.pin_memory, worker_init_fn=_worker_init if nw else None,
             prefetch_factor=self.cfg.prefetch_factor if nw > 0 else None,
         )
 

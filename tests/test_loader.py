@@ -20,7 +20,8 @@ import torch
 import webdataset as wds
 
 from pipeline import loader as L
-from pipeline.schema import G, N, FramePair, decode_sample, encode_sample, image_member
+from pipeline.schema import (SCHEMA_VERSION, G, N, FramePair, add_checksums, decode_sample, encode_sample, image_member,
+                             pack_mask)
 
 H, W = 16, 24
 YAWS_DEG = (0.0, -55.0, -110.0, 180.0, 110.0, 55.0)  # clockwise ring seen from above
@@ -80,7 +81,7 @@ def write_shard_set(root: Path, sizes, seed=0, extra_members=None, **kinds) -> d
         entries.append({"name": name, "samples": size, "bytes": len(data), "keys": keys,
                         "sha256": hashlib.sha256(data).hexdigest()})
     # pipeline/writer.py's manifest format (uneven shard sizes are what the writer cannot make)
-    manifest = {"manifest_version": 1, "schema_version": 1, "source": {"name": "test", "version": "0"},
+    manifest = {"manifest_version": 1, "schema_version": SCHEMA_VERSION, "source": {"name": "test", "version": "0"},
                 "build_args": {"sizes": list(sizes), "seed": seed}, "samples_per_shard": max(sizes),
                 "shards_expected": len(sizes), "samples_expected": sum(sizes), "complete": True,
                 "total_samples": sum(sizes), "shards": entries}
@@ -103,10 +104,12 @@ class RandomPairs:
         return make_pair(f"synthetic-w-{i:04d}", np.random.default_rng(i))
 
 
-def run_epoch(cfg: L.LoaderConfig, rank: int, world_size: int, epoch: int):
+def run_epoch(cfg: L.LoaderConfig, rank: int, world_size: int, epoch: int, raw: bool = False):
+    """(loader, batches, keys) of one epoch; the batches as the trainer gets them (``batch_to_device``
+    on the CPU: the documented float batch) unless ``raw`` (as the loader yields them)."""
     ld = L.build_loader(cfg, rank=rank, world_size=world_size)
     ld.set_epoch(epoch)
-    batches = list(ld)
+    batches = list(ld) if raw else [L.batch_to_device(b, "cpu") for b in ld]
     return ld, batches, [k for b in batches for k in b["key"]]
 
 
@@ -248,7 +251,7 @@ def test_truncated_tar_and_corrupt_jpeg_are_skipped_and_counted(tmp_path, caplog
     ld, batches, keys = run_epoch(cfg, 0, 1, 0)
     assert sorted(keys) == sorted(expected)  # the rest of the data still arrives
     st = ld.stats
-    assert st["read_errors"] >= 1
+    assert st["read_errors"] == 1  # one truncated tar is one read error (issue 13.10), not one per layer
     assert st["short_shards"] == 1 and st["missing_samples"] == 1  # sample 3 of shard 1 never arrives
     assert st["bad_samples"] == 2  # the partial sample 2 of shard 1 + the corrupt JPEG
     assert st["samples"] == len(expected)
@@ -260,6 +263,46 @@ def test_truncated_tar_and_corrupt_jpeg_are_skipped_and_counted(tmp_path, caplog
     assert len(batches) == len(ld) == 6
     assert ld.stats["bad_samples"] >= 2 and ld.stats["repeated_samples"] >= 1
     assert set(keys) <= expected
+
+
+def _flip_byte_inside_member(tar: Path, member_name: str, at: float = 0.6) -> None:
+    """Flip one bit of the byte at fraction ``at`` of a member's data, in the tar file on disk."""
+    import tarfile
+    with tarfile.open(tar) as tf:
+        m = tf.getmember(member_name)
+    data = bytearray(tar.read_bytes())
+    data[m.offset_data + int(m.size * at)] ^= 0x04
+    tar.write_bytes(bytes(data))
+
+
+def test_a_flipped_byte_inside_a_jpeg_is_skipped_counted_and_named(tmp_path, caplog):
+    """Issue 13.6: the damaged JPEG still decodes (to another image, no error) yet is never trained on."""
+    from pipeline.writer import iter_shard_samples, write_shards
+    write_shards(RandomPairs(6), tmp_path, samples_per_shard=2, workers=1, progress=False)
+    tar = tmp_path / "shard-000001.tar"
+    bad_key = "synthetic-w-0003"
+    member = f"{bad_key}.{image_member(1, 4)}"
+    good = [raw for raw in iter_shard_samples(tar) if raw["__key__"] == bad_key][0][image_member(1, 4)]
+    _flip_byte_inside_member(tar, member)
+    flipped = [raw for raw in iter_shard_samples(tar) if raw["__key__"] == bad_key][0][image_member(1, 4)]
+    # the premise: OpenCV decodes the damaged JPEG without an error, to a different image
+    a = cv2.imdecode(np.frombuffer(good, np.uint8), cv2.IMREAD_COLOR)
+    b = cv2.imdecode(np.frombuffer(flipped, np.uint8), cv2.IMREAD_COLOR)
+    assert b is not None and b.shape == a.shape and not np.array_equal(a, b)
+    for train in (False, True):
+        caplog.clear()
+        cfg = L.LoaderConfig(str(tmp_path), batch_size=1, num_workers=0, train=train, shuffle_buffer=0)
+        with caplog.at_level("WARNING", logger="pipeline.loader"):
+            ld, batches, keys = run_epoch(cfg, 0, 1, 0)
+        assert ld.stats["bad_samples"] == 1 and ld.stats["corrupt_samples"] == 1 and ld.stats["read_errors"] == 0
+        assert bad_key not in keys[:5]  # first pass: every other sample, the damaged one skipped
+        if not train:
+            assert sorted(keys) == sorted(f"synthetic-w-{i:04d}" for i in range(6) if i != 3)
+        else:
+            assert len(batches) == len(ld) == 6 and ld.stats["repeated_samples"] == 1  # quota topped up
+            assert bad_key not in keys
+        msgs = [r.getMessage() for r in caplog.records if bad_key in r.getMessage()]
+        assert len(msgs) == 1 and str(tar) in msgs[0] and image_member(1, 4) in msgs[0], caplog.text
 
 
 def test_all_broken_worker_fails_loudly_in_train_mode(tmp_path):
@@ -396,11 +439,16 @@ def test_manifest_errors_name_the_file(tmp_path):
 def test_compact_batches_convert_to_the_float_batch(tmp_path):
     write_shard_set(tmp_path, [2, 1])
     base = dict(shards=str(tmp_path), batch_size=2, num_workers=1, train=False)
-    full = run_epoch(L.LoaderConfig(**base), 0, 1, 0)[1]
-    compact = run_epoch(L.LoaderConfig(**base, compact=True), 0, 1, 0)[1]
-    assert compact[0]["images"].dtype == torch.uint8 and compact[0]["sky"].dtype == torch.bool
+    full = run_epoch(L.LoaderConfig(**base, compact=False), 0, 1, 0, raw=True)[1]
+    compact = run_epoch(L.LoaderConfig(**base), 0, 1, 0, raw=True)[1]  # compact is the default
+    c0 = compact[0]
+    assert c0["images"].dtype == torch.uint8 and c0["images"].shape == (2, G, N, H, W, 3)
+    assert c0["depth"].dtype == c0["prior"].dtype == torch.int16 and c0["depth"].shape == (2, G, N, 1, H, W)
+    assert c0["sky"].dtype == torch.uint8 and c0["sky"].shape == (2, G, N, 1, H * W // 8)  # packed bits
+    assert c0["occ"].shape == (2, N, 1, H * W // 8)
+    assert full[0]["images"].dtype == torch.float32
     for f, c in zip(full, compact):
-        c = L.to_float_batch(c)
+        c = L.batch_to_device(c, "cpu")
         for k in ("images", "K", "E", "T_world_ego", "depth", "prior", "sky", "occ", "depth_range"):
             assert c[k].dtype == torch.float32 and torch.equal(f[k], c[k]), k
         assert f["key"] == c["key"]
@@ -417,11 +465,18 @@ def test_benchmark_quick_writes_the_expected_json(tmp_path):
     bench.main(["--quick", "--workers", "1", "--json", str(out), "--workdir", str(tmp_path / "work")])
     report = json.loads(out.read_text())
     assert report["config"]["workers"] == [1] and report["config"]["quick"] is True
-    for method in ("loader", "loader_compact", "per_file", "decode_jpeg", "decode_all"):
-        r = report["results"][method]["1"]
+    for method in ("loader", "loader_float", "per_file", "per_file_same", "decode_limit"):
+        r = report["loader"]["results"][method]["1"]
         assert r["samples"] == report["config"]["samples"]
         assert r["samples_per_s"] > 0 and r["images_per_s"] == pytest.approx(12 * r["samples_per_s"])
-    assert set(report["ratios"]["1"]) >= {"loader_vs_per_file", "loader_vs_decode_jpeg", "loader_vs_decode_all"}
+    assert set(report["loader"]["ratios"]["1"]) >= {"loader_vs_per_file", "loader_vs_decode_limit"}
+    # every member the trainer reads is in the measured shards, and the top-level keys are there
+    assert set(report["data"]["members"]) == {"json", "crc.json", "jpg", "depth", "prior", "sky", "occ"}
+    assert report["loader_vs_decode_limit"] == report["loader"]["ratios"]["1"]["loader_vs_decode_limit"]
+    assert report["loader_vs_per_file"] == report["loader"]["ratios"]["1"]["loader_vs_per_file"]
+    for kind in ("depth", "prior", "sky", "occ"):
+        assert report["members"][kind]["schema1_png"]["decode_ms"] > 0 and report["members"][kind]["schema2"]["bytes"] > 0
+    assert report["builder"]["ratios"]["1"]["builder_vs_encode_limit"] > 0
 
 
 def test_rank_and_world_size_default_to_torch_distributed(tmp_path, monkeypatch):
@@ -438,8 +493,8 @@ def test_compact_augmentation_matches_the_float_path(tmp_path):
     write_shard_set(tmp_path, [2, 2], sky=False)
     base = dict(shards=str(tmp_path), batch_size=2, num_workers=0, seed=3, augment=True,
                 jitter=L.ColorJitter(p=1.0))
-    full = run_epoch(L.LoaderConfig(**base), 0, 1, 0)[1]
-    compact = run_epoch(L.LoaderConfig(**base, compact=True), 0, 1, 0)[1]
+    full = run_epoch(L.LoaderConfig(**base, compact=False), 0, 1, 0, raw=True)[1]
+    compact = run_epoch(L.LoaderConfig(**base, compact=True), 0, 1, 0, raw=True)[1]
     for f, c in zip(full, compact):
         assert f["key"] == c["key"]
         c = L.to_float_batch(c)
@@ -494,7 +549,7 @@ def test_worker_batches_equal_in_process_collate_with_absent_kinds(tmp_path, com
     """Kinds no sample has are made in the main process (DeferredZeros): the batch is still exactly collate's."""
     pairs = write_shard_set(tmp_path, [2, 2], prior=False, sky=False, occ=False)
     cfg = L.LoaderConfig(str(tmp_path), batch_size=2, num_workers=1, train=False, compact=compact)
-    _, batches, keys = run_epoch(cfg, 0, 1, 0)
+    _, batches, keys = run_epoch(cfg, 0, 1, 0, raw=True)
     assert sorted(keys) == sorted(pairs) and len(batches) == 2
     for b in batches:
         ref = L.collate([decode_sample(encode_sample(pairs[k])) for k in b["key"]], compact=compact)
@@ -523,3 +578,67 @@ def test_deferred_zeros_only_for_kinds_no_sample_has():
     assert out["sky"][1].abs().sum() == 0 and out["has_sky"].tolist() == [True, False]
     full = L.materialize_deferred(out, pin=False)
     assert torch.equal(full["prior"], torch.zeros(2, G, N, 1, H, W))
+
+
+def _write_raw_shard(root: Path, samples: list[dict]) -> None:
+    """One shard of the given encoded samples + a manifest in the writer's format."""
+    root.mkdir(parents=True, exist_ok=True)
+    with wds.TarWriter(str(root / "shard-000000.tar")) as tw:
+        for s in samples:
+            tw.write(s)
+    data = (root / "shard-000000.tar").read_bytes()
+    keys = [s["__key__"] for s in samples]
+    manifest = {"manifest_version": 1, "schema_version": SCHEMA_VERSION, "source": {"name": "test", "version": "0"},
+                "build_args": {}, "samples_per_shard": len(keys), "shards_expected": 1, "samples_expected": len(keys),
+                "complete": True, "total_samples": len(keys),
+                "shards": [{"name": "shard-000000.tar", "samples": len(keys), "bytes": len(data), "keys": keys,
+                            "sha256": hashlib.sha256(data).hexdigest()}]}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_compact_slots_mixed_kinds_and_a_sample_failing_half_way(tmp_path):
+    """The compact assembler decodes into batch slots: a sample that fails after writing part of its slot
+    leaves nothing behind for the next one, and kinds that only later samples have are still exact."""
+    rng = np.random.default_rng(11)
+    a = make_pair("synthetic-m-0000", rng)  # every kind; its sky member will be of the wrong size
+    b = make_pair("synthetic-m-0001", rng, prior=False, sky=False, occ=False)
+    c = make_pair("synthetic-m-0002", rng, prior=False, sky=False, occ=False)
+    d = make_pair("synthetic-m-0003", rng, occ=False)
+    bad = encode_sample(a)
+    bad["f1.5.sky.zst"] = pack_mask(np.zeros((H, W + 8), bool))
+    samples = [add_checksums(bad)] + [encode_sample(p) for p in (b, c, d)]
+    _write_raw_shard(tmp_path / "one", samples)
+    # batch size 1: slot 0 takes a (fails after its images, depth and prior are written), then b
+    ld, batches, keys = run_epoch(L.LoaderConfig(str(tmp_path / "one"), batch_size=1, num_workers=1, train=False),
+                                  0, 1, 0, raw=True)
+    assert keys == [b.key, c.key, d.key] and ld.stats["bad_samples"] == 1
+    for batch, p in zip(batches, (b, c, d)):
+        ref = L.collate([decode_sample(encode_sample(p))], compact=True)
+        for k, v in ref.items():
+            assert (batch[k] == v) if k == "key" else torch.equal(batch[k], v), (p.key, k)
+    # batch size 2, [b, c] then [d]: kinds appear only in the last batch; and [c, d] mixes them in one batch
+    for order in ((b, c, d), (c, d, b)):
+        root = tmp_path / ("two-" + "".join(p.key[-1] for p in order))
+        _write_raw_shard(root, [encode_sample(p) for p in order])
+        _, batches, _ = run_epoch(L.LoaderConfig(str(root), batch_size=2, num_workers=1, train=False), 0, 1, 0,
+                                  raw=True)
+        for batch in batches:
+            pairs = {p.key: p for p in order}
+            ref = L.collate([decode_sample(encode_sample(pairs[k])) for k in batch["key"]], compact=True)
+            for k, v in ref.items():
+                assert (batch[k] == v) if k == "key" else torch.equal(batch[k], v), (batch["key"], k)
+
+
+def test_shards_of_an_older_schema_are_refused_with_the_rebuild_command(tmp_path):
+    from pipeline.sources.synthetic import SyntheticWorld
+    from pipeline.writer import ManifestError, write_shards
+    write_shards(SyntheticWorld(scenes=1, frames_per_scene=2, height=32, width=64, seed=2), tmp_path, samples_per_shard=1,
+                 progress=False)
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    m["schema_version"] = 1
+    (tmp_path / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ManifestError) as e:
+        L.build_loader(L.LoaderConfig(str(tmp_path), num_workers=0))
+    assert str(tmp_path / "manifest.json") in str(e.value) and "schema_version 1" in str(e.value)
+    assert (f"python jobs/build_shards.py synthetic --out {tmp_path} --scenes 1 --frames-per-scene 2 --height 32 "
+            f"--width 64 --seed 2 --split train --samples-per-shard 1 --replace-older-schema") in str(e.value)
