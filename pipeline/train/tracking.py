@@ -1,4 +1,4 @@
-"""MLflow tracking for a training run, and the validation depth mosaics.
+"""MLflow tracking for a training run (the validation depth mosaics are in ``pipeline/vis.py``).
 
 * Tracking URI: ``TrackingConfig.tracking_uri``, else ``MLFLOW_TRACKING_URI``,
   else a local sqlite store ``sqlite:///<runs_dir>/<job>/mlflow.db`` (the run
@@ -18,10 +18,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
-
-from pipeline.fileio import write_atomic
+# The pictures moved to pipeline/vis.py (one module for the trainer, evaluate, infer and
+# compare_runs); re-exported here for code that imported them from this module.
+from pipeline.vis import colorize_depth, colorize_error, depth_mosaic, write_png  # noqa: F401
 
 MLFLOW_STATUSES = ("FINISHED", "FAILED", "KILLED")
 
@@ -146,61 +145,3 @@ class Tracker:
         if self._active:
             self.client.set_terminated(self.run_id, status=status)
             self._active = False
-
-
-# ----------------------------------------------------------------------------- depth mosaics
-
-
-def colorize_depth(depth: np.ndarray, d_min: float, d_max: float) -> np.ndarray:
-    """depth [H,W] metres -> uint8 [H,W,3] RGB, log scale over the fixed range [d_min, d_max]
-    (near = warm, far = cool) so colours mean the same metres in every image and evaluation."""
-    d = np.clip(depth.astype(np.float64), d_min, d_max)
-    t = np.log(d / d_min) / np.log(d_max / d_min)
-    u8 = np.round((1.0 - t) * 255.0).astype(np.uint8)
-    return cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
-
-
-def colorize_error(pred: np.ndarray, gt: np.ndarray, err_max: float) -> np.ndarray:
-    """|pred - gt| at LiDAR pixels (gt > 0) -> uint8 [H,W,3] RGB on black, fixed range [0, err_max] metres.
-    Points are dilated to 3x3 so sparse returns stay visible in a small image."""
-    valid = gt > 0
-    err = np.where(valid, np.abs(pred - gt), 0.0)
-    u8 = np.round(np.clip(err / err_max, 0.0, 1.0) * 255.0).astype(np.uint8)
-    col = cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)
-    kernel = np.ones((3, 3), np.uint8)
-    grown = cv2.dilate(valid.astype(np.uint8), kernel) > 0
-    col_grown = cv2.dilate(col * valid[..., None].astype(np.uint8), kernel)  # max over neighbours: a point's colour
-    out = np.zeros_like(col)
-    out[grown] = col_grown[grown]
-    return out
-
-
-def depth_mosaic(images: np.ndarray, pred: np.ndarray, gt: np.ndarray, d_min: float, d_max: float,
-                 err_max: float) -> np.ndarray:
-    """The six-camera mosaic of one sample.
-
-    images [N,3,H,W] float RGB in [0,1]; pred, gt [N,H,W] metres (gt 0 = no LiDAR).
-    Returns uint8 [3H, N*W, 3] RGB: row 0 the images, row 1 predicted depth
-    (``colorize_depth``, fixed range), row 2 the LiDAR error (``colorize_error``);
-    columns are the cameras in ring order.
-    """
-    if images.ndim != 4 or images.shape[1] != 3:
-        raise ValueError(f"depth_mosaic: images must be [N,3,H,W], got {images.shape}")
-    n, _, h, w = images.shape
-    if pred.shape != (n, h, w) or gt.shape != (n, h, w):
-        raise ValueError(f"depth_mosaic: pred {pred.shape} and gt {gt.shape} must be {(n, h, w)}")
-    rgb = np.round(np.clip(images.transpose(0, 2, 3, 1), 0, 1) * 255).astype(np.uint8)
-    rows = [
-        np.concatenate(list(rgb), axis=1),
-        np.concatenate([colorize_depth(pred[i], d_min, d_max) for i in range(n)], axis=1),
-        np.concatenate([colorize_error(pred[i], gt[i], err_max) for i in range(n)], axis=1),
-    ]
-    return np.concatenate(rows, axis=0)
-
-
-def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
-    """RGB uint8 -> PNG, atomically."""
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError(f"cv2.imencode failed for {str(path)!r}")
-    write_atomic(path, buf.tobytes())
