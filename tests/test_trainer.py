@@ -125,7 +125,10 @@ def test_loss_falls_and_mlflow_holds_everything(tmp_path, shards):
     pngs = sorted((local / "vis" / "step-00000006").glob("*.png"))
     assert len(pngs) == 1
     img = cv2.imread(str(pngs[0]))
-    assert img.shape == (3 * H, 6 * W, 3)
+    from pipeline.vis import depth_colorbar, error_colorbar
+
+    bars = depth_colorbar(6 * W, 0.1, 80.0).shape[0] + error_colorbar(6 * W, 5.0).shape[0]
+    assert img.shape == (3 * H + bars, 6 * W, 3)  # images, depth, error rows; a colour bar under depth and error
     assert load_config(local / "config.yaml") == cfg
     assert "CAM_FRONT" in (local / "eval" / "step-00000006.txt").read_text()
 

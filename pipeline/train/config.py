@@ -111,13 +111,24 @@ class LoopConfig:
 
 @dataclass
 class EvalConfig:
-    """Evaluation in the loop on the validation split."""
+    """Evaluation on the validation split: in the loop, and the defaults of ``jobs/evaluate.py``
+    (``pipeline/train/evaluate.py`` is the one code path of both)."""
 
     every_steps: int = 1000  # 0 = only at the end
     at_end: bool = True
-    max_batches: int = 0  # 0 = the whole validation split (exact); >0 only for smoke runs
+    max_batches: int = 0  # 0 = the whole validation split (exact); >0 evaluates a part (needs allow_partial)
     num_vis: int = 2  # validation samples rendered as six-camera mosaics each evaluation
     vis_error_max: float = 5.0  # metres; LiDAR |error| colour range [0, vis_error_max]
+    # Depth caps D_max in metres, all computed in one pass: the first is logged under val/, each
+    # other under val_<cap>m/ (e.g. [200, 80]: DDAD's Table I cap and Tables III/IV's).
+    # [] = each sample's own D_max (its shard depth_range: 200 m DDAD, 80 m nuScenes), under val/.
+    max_depths: list[float] = field(default_factory=list)
+    min_depth: float = 0.1  # metres; LiDAR points at or below it are not evaluated
+    flip: bool = False  # SurroundDepth's flip post-processing (a second, mirrored forward pass)
+    # An evaluation that saw fewer samples than the manifests list (a missing or damaged shard,
+    # or max_batches) is logged under val_partial/ and tags the run; with allow_partial false
+    # the final evaluation then fails the run (after its last checkpoint is saved).
+    allow_partial: bool = False
 
 
 @dataclass
@@ -193,6 +204,14 @@ def _validate_trainer_sections(cfg: TrainConfig) -> None:
     _check(cfg.eval.max_batches >= 0, "eval.max_batches", "must be >= 0")
     _check(cfg.eval.num_vis >= 0, "eval.num_vis", "must be >= 0")
     _check(cfg.eval.vis_error_max > 0, "eval.vis_error_max", "must be > 0")
+    _check(cfg.eval.min_depth > 0, "eval.min_depth", f"must be > 0, got {cfg.eval.min_depth}")
+    _check(all(d > cfg.eval.min_depth for d in cfg.eval.max_depths), "eval.max_depths",
+           f"every cap must exceed eval.min_depth ({cfg.eval.min_depth} m), got {cfg.eval.max_depths}")
+    _check(len({f"{d:g}" for d in cfg.eval.max_depths}) == len(cfg.eval.max_depths), "eval.max_depths",
+           f"caps must be distinct, got {cfg.eval.max_depths}")
+    _check(not (cfg.eval.max_batches > 0 and cfg.eval.at_end and not cfg.eval.allow_partial), "eval.max_batches",
+           f"{cfg.eval.max_batches} > 0 evaluates only part of the validation split, so the final evaluation "
+           "would fail as partial: set eval.allow_partial=true as well (or eval.max_batches=0)")
     _check(cfg.checkpoint.every_steps >= 0, "checkpoint.every_steps", "must be >= 0")
     _check(cfg.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be >= 1")
     # Random MobileSAM weights would train the adapter and the semantic loss against noise

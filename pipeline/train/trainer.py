@@ -42,7 +42,7 @@ from pipeline.loader import LoaderConfig, build_loader
 from pipeline.schema import CAMERA_RINGS
 from pipeline.train.checkpoint import CheckpointError, CheckpointManager, resolve_resume, write_atomic
 from pipeline.train.config import ConfigError, TrainConfig, check_weight_files, flatten, to_yaml
-from pipeline.train.evaluate import evaluate, to_device
+from pipeline.train.evaluate import EvalSpec, PartialEvaluationError, check_complete, evaluate, publish, to_device
 from pipeline.train.schedule import build_schedule, set_lr
 from pipeline.train.tracking import Tracker, local_artifact_root, resolve_tracking_uri
 from semismd.losses import LOSS_NAMES, SemiSMDLoss
@@ -465,23 +465,15 @@ def _loop(cfg, acc, model, core, optimizer, loss_fn, sam, train_loader, val_load
     run_t0, run_step0 = time.perf_counter(), state["step"]
     range_checked = False
 
-    def do_eval(step: int) -> None:
-        res = evaluate(core, val_loader, acc, cameras=cameras, step=step, min_depth=0.1,
-                       max_batches=cfg.eval.max_batches, num_vis=cfg.eval.num_vis, vis_dir=vis_dir,
-                       vis_error_max=cfg.eval.vis_error_max, autocast=acc.autocast)
+    def do_eval(step: int):
+        # the one evaluation path (pipeline/train/evaluate.py), shared with jobs/evaluate.py
+        res = evaluate(core, val_loader, acc, EvalSpec.from_config(cfg), step=step, vis_dir=vis_dir,
+                       autocast=acc.autocast)
         result.eval_metrics = res.metrics
         if acc.is_main_process:
-            console.line(f"evaluation at step {step}: {res.samples} validation samples "
-                         f"(manifests: {res.expected_samples})\n{res.table}")
-            write_atomic(eval_dir / f"step-{step:08d}.json",
-                         json.dumps({"step": step, "samples": res.samples, "metrics": res.metrics,
-                                     "table": res.table}, indent=1))
-            metrics = dict(res.metrics)
-            metrics["val/samples"] = float(res.samples)
-            tracker.log_metrics(metrics, step)
-            for p in res.vis:
-                tracker.log_artifact(p, f"vis/step-{step:08d}")
-            tracker.log_text(res.table, f"eval/step-{step:08d}.txt")
+            console.line(res.summary())
+            publish(res, eval_dir / f"step-{step:08d}", tracker)
+        return res
 
     def do_save(step: int) -> None:
         nonlocal last_saved
@@ -588,10 +580,11 @@ def _loop(cfg, acc, model, core, optimizer, loss_fn, sam, train_loader, val_load
                 do_save(step)
         del it
 
-    if val_loader is not None and cfg.eval.at_end:
-        do_eval(state["step"])
+    final_eval = do_eval(state["step"]) if (val_loader is not None and cfg.eval.at_end) else None
     if last_saved != state["step"]:
         do_save(state["step"])
+    if final_eval is not None:  # after the save: a partial final evaluation fails the run, loses nothing
+        check_complete(final_eval, cfg.eval.allow_partial)
 
 
 def _check_depth_range(batch: dict, cfg, console) -> None:
@@ -691,6 +684,9 @@ def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
         return 2
     except MissingShardsError as e:
         print(f"error: {e}\nbuild them with:\n  {shard_command(e.split, e.path)}", file=sys.stderr)
+        return 2
+    except PartialEvaluationError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     if result.mlflow_run_id and result.tracking_uri and is_main_process_env():
         print(f"done: {result.step} steps, run folder {result.run_dir}, MLflow run {result.mlflow_run_id} "
