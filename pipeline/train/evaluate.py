@@ -139,6 +139,7 @@ class EvalResult:
     image_size: tuple[int, int] | None = None
     sample_max_depth: float | None = None
     vis: list[Path] = field(default_factory=list)
+    vis_missing: list[str] = field(default_factory=list)  # fixed samples rank 0 did not get to render
 
     @property
     def complete(self) -> bool:
@@ -197,6 +198,8 @@ class EvalResult:
             lines.append(c.table)
         lines.append(f"pose vs odometry ({self.pose['count']} samples): translation {self.pose['trans_err_m']:.4f} m, "
                      f"rotation {self.pose['rot_err_deg']:.4f} deg")
+        if self.vis_missing:
+            lines.append(f"WARNING: no mosaic for the fixed sample(s) {self.vis_missing}: not read in this evaluation")
         return "\n".join(lines)
 
     def _cap_label(self, i: int) -> str:
@@ -414,7 +417,8 @@ def evaluate(model: torch.nn.Module, loader, accelerator, spec: EvalSpec, *, ste
                       expected_samples=expected,
                       loader_stats={k: int(v) for k, v in zip(stat_keys, counts[2:].tolist())},
                       image_size=(int(extent[2]), int(extent[3])) if samples else None,
-                      sample_max_depth=hi if (samples and hi == lo) else None, vis=vis_paths)
+                      sample_max_depth=hi if (samples and hi == lo) else None, vis=vis_paths,
+                      vis_missing=[k for k in (want or []) if not any(p.stem == k for p in vis_paths)])
 
 
 def _render(batch: dict, pred: torch.Tensor, gt: torch.Tensor, want: list[str] | None, spec: EvalSpec,
