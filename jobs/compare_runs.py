@@ -2,7 +2,7 @@
 
     python jobs/compare_runs.py --experiment semismd-ddad --out reports/ddad
     python jobs/compare_runs.py --experiment semismd-ddad --runs full no-sam --out reports/ablation
-    python jobs/compare_runs.py --experiment semismd-ddad --filter "params.model.use_stst = 'false'" --out r/
+    python jobs/compare_runs.py --experiment semismd-ddad --filter "params.model.use_stst = 'False'" --out r/
     python jobs/compare_runs.py --experiment semismd-ddad --benchmark bench/model.json --out reports/ddad
 
 Writes to --out (a new or empty folder, or with --overwrite an earlier report): tables.md (also
