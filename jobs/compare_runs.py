@@ -132,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
         if not uri:
             raise UsageError("no MLflow store: pass --tracking-uri URI (e.g. sqlite:///runs/ddad/mlflow.db) or set "
                              "MLFLOW_TRACKING_URI")
+        if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
+            raise UsageError(f"MLflow store {uri!r} does not exist")  # MlflowClient would create an empty one
         _check_out(out, args.overwrite)
         client = MlflowClient(tracking_uri=uri)
         report = build_report(client, args)

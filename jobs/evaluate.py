@@ -86,6 +86,9 @@ def _tracking(args, loaded) -> tuple[str, str | None]:
         if loaded.run_dir is None:
             raise UsageError("no MLflow store known for this export: pass --tracking-uri or --no-mlflow")
         uri = default_tracking_uri(loaded.run_dir.parent)
+    if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
+        # MlflowClient would create an empty store there: a typo must not leave a database behind
+        raise UsageError(f"MLflow store {uri!r} does not exist: pass --tracking-uri, or --no-mlflow")
     from mlflow import MlflowClient
     from mlflow.exceptions import MlflowException
 

@@ -193,6 +193,8 @@ def read_image_folder(folder: str | os.PathLike, cameras: list[str], dataset: st
     for i, c in enumerate(cal["cameras"]):
         if not isinstance(c, dict) or not isinstance(c.get("name"), str):
             raise InferInputError(f"{str(cal_path)!r}: cameras[{i}].name missing")
+        if c["name"] in entries:
+            raise InferInputError(f"{str(cal_path)!r}: cameras[{i}].name {c['name']!r} is listed twice")
         if c["name"] not in cameras:
             raise InferInputError(f"{str(cal_path)!r}: cameras[{i}].name {c['name']!r} is not a camera of the "
                                   f"model's ring {cameras}")

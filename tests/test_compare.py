@@ -179,11 +179,13 @@ def test_compare_runs_bad_input_exits_2_and_writes_nothing(store, tmp_path, caps
         (["--experiment", EXP, "--runs", "A", "Z"], "no training run named 'Z'"),
         (["--experiment", EXP, "--filter", "params.x ==== 1"], "--filter"),
         (["--experiment", EXP, "--benchmark", str(tmp_path / "none.json")], "--benchmark"),
+        (["--experiment", EXP, "--tracking-uri", f"sqlite:///{tmp_path / 'typo.db'}"], "does not exist"),
     ]
     for extra, message in cases:
-        assert job.main(extra + base) == 2, message
+        assert job.main(base + extra) == 2, message  # the last --tracking-uri wins
         assert message in capsys.readouterr().err, message
         assert not out.exists()
+    assert not (tmp_path / "typo.db").exists()
     out.mkdir()
     (out / "mine.txt").write_text("x")
     assert job.main(["--experiment", EXP, *base]) == 2

@@ -395,6 +395,7 @@ def test_evaluate_job_bad_input_exits_2_and_writes_nothing(trained, tmp_path, ca
         (["--run", str(run_dir), "--shards", str(shards / "train"), "--split", "val"], "built for split 'train'"),
         (["--run", str(run_dir), "--shards", str(tmp_path / "none")], "no shard set"),
         (["--run", str(run_dir), "--max-depth", "0.05"], "must exceed min_depth"),
+        (["--run", str(run_dir), "--tracking-uri", f"sqlite:///{tmp_path / 'typo.db'}"], "does not exist"),
     ]
     for extra, message in cases:
         argv = ["--shards", str(shards), "--num-workers", "0", "--no-progress", *extra]
@@ -415,3 +416,4 @@ def test_evaluate_job_bad_input_exits_2_and_writes_nothing(trained, tmp_path, ca
     assert sorted(p.name for p in (run_dir / "eval").iterdir()) == before
     assert not any(p.name.startswith(".tmp-") for p in (run_dir / "eval").iterdir())
     assert len(client.search_runs([exp_id])) == n_runs
+    assert not (tmp_path / "typo.db").exists()

@@ -67,7 +67,8 @@ def _threads():
 
 @pytest.fixture(scope="module")
 def ddad_shards(tmp_path_factory):
-    """scene_02 of the real DDAD sample at 448x800 with self-occlusion masks (rows >= 413 body after resizing)."""
+    """scene_02 of the real DDAD sample at 192x352 (a small multiple of 32, to keep the CPU forward short)
+    with self-occlusion masks (the bottom rows are vehicle body)."""
     root = tmp_path_factory.mktemp("ddad_infer")
     masks = root / "mask"
     for cam in CAMERA_RINGS["ddad"]:
@@ -78,7 +79,7 @@ def ddad_shards(tmp_path_factory):
     out = root / "train"  # scene_02 is in the sample's train split
     rc = _job("build_shards").main(["ddad", "--dataroot", str(DDAD_ROOT), "--split", "train", "--scenes", "scene_02",
                                     "--out", str(out), "--mask-dir", str(masks), "--samples-per-shard", "1",
-                                    "--no-progress"])
+                                    "--height", "192", "--width", "352", "--no-progress"])
     assert rc == 0
     return out
 
@@ -97,7 +98,8 @@ def test_infer_on_real_ddad_writes_input_size_pictures_and_a_cloud_on_valid_pixe
     index = json.loads((out / "frames.json").read_text())
     assert [f["key"] for f in index["frames"]] == [pair.key]
     H, W = pair.image_size
-    assert (H, W) == (448, 800)
+    assert (H, W) == (192, 352)
+    assert pair.occ[:, -1].all() and not pair.occ[:, 0].any()  # the masks are there to be respected
     depth16 = {}
     for cam in CAMERA_RINGS["ddad"]:
         d16 = cv2.imread(str(frame / f"{cam}_depth16.png"), cv2.IMREAD_UNCHANGED)
@@ -123,7 +125,7 @@ def test_infer_on_real_ddad_writes_input_size_pictures_and_a_cloud_on_valid_pixe
         assert np.abs(uv - np.c_[iu, iv]).max() < 1e-2, cam
         assert ((iu % stride == 0) & (iv % stride == 0)).all() and (iu >= 0).all() and (iu < W).all() \
             and (iv >= 0).all() and (iv < H).all(), cam
-        # ... that is valid: not on the vehicle body (mask rows >= 413), depth below the cloud's limit,
+        # ... that is valid: not on the vehicle body (the mask's bottom rows), depth below the cloud's limit,
         # and at the depth written for that pixel
         assert not pair.occ[n][iv, iu].any(), cam
         assert np.abs(X[:, 2] - depth16[cam][iv, iu]).max() < 1 / 512 + 1e-3 * X[:, 2].max(), cam

@@ -468,7 +468,7 @@ def _loop(cfg, acc, model, core, optimizer, loss_fn, sam, train_loader, val_load
     def do_eval(step: int):
         # the one evaluation path (pipeline/train/evaluate.py), shared with jobs/evaluate.py
         res = evaluate(core, val_loader, acc, EvalSpec.from_config(cfg), step=step, vis_dir=vis_dir,
-                       autocast=acc.autocast)
+                       autocast=acc.autocast, progress=cfg.train.progress_bar)
         result.eval_metrics = res.metrics
         if acc.is_main_process:
             console.line(res.summary())
