@@ -688,10 +688,12 @@ def to_float_batch(batch: dict) -> dict:
     else:
         h, w = x.shape[-2], x.shape[-1]
     for k, scale in (("depth", schema.DEPTH_SCALE), ("prior", schema.PRIOR_SCALE)):
-        if out[k].dtype == torch.int16:  # int16 holds the uint16 code's bits: widen, mask, then scale
+        if k in out and out[k].dtype == torch.int16:  # int16 holds the uint16 code's bits: widen, mask, then scale
             out[k] = (out[k].to(torch.int32) & 0xFFFF).to(torch.float32).div_(scale)
     for k in ("sky", "occ"):
-        m = out[k]
+        m = out.get(k)
+        if m is None:
+            continue
         if m.dtype == torch.uint8:
             shifts = torch.arange(7, -1, -1, dtype=torch.uint8, device=m.device)
             bits = (m.unsqueeze(-1) >> shifts) & 1  # [..., nbytes, 8], MSB first as np.packbits
