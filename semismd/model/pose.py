@@ -67,6 +67,14 @@ class PoseNet(nn.Module):
             nn.Conv2d(hidden, hidden, 3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(hidden, hidden, 3, padding=1), nn.ReLU(inplace=True),
             nn.Conv2d(hidden, 6, 1))
+        # He initialisation for the ReLU stack: with PyTorch's default conv init the activations
+        # shrank ~3x per layer (0.12 -> 0.007 at the head's input, measured), so one optimiser
+        # step moved the predicted motion by ~1 mm and learning the 0.5-2 m motions took
+        # thousands of steps even with direct supervision.
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_in", nonlinearity="relu")
+                nn.init.zeros_(m.bias)
         # A near-zero head: the untrained net predicts (almost) no motion, and gradients still
         # reach every layer from the first step (an exactly zero head would block them once).
         nn.init.normal_(self.decoder[-1].weight, std=1e-3)
