@@ -62,6 +62,16 @@ class DepthDecoder(nn.Module):
             in1 = dec_channels[i] + (enc_channels[i - 1] if i > 0 else 0)
             self.upconv1.append(ConvBlock(in1, dec_channels[i]))
         self.dispconv = nn.ModuleList([nn.Conv2d(dec_channels[s], 1, 3) for s in range(num_outputs)])
+        # He initialisation (fan-in; ELU is ReLU-like for positive inputs): with PyTorch's default
+        # the features shrank to ~0.08 at the last stage (measured), so a step of Adam moved the
+        # disparity logit by ~0.006 and spreading it over the 2-40 m of a street took hundreds of
+        # steps.  The heads start 10x smaller, so the untrained depth stays near model.init_depth.
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_in", nonlinearity="relu")
+                nn.init.zeros_(m.bias)
+        for conv in self.dispconv:
+            conv.weight.data.mul_(0.1)
 
     @property
     def level_feature_channels(self) -> tuple[int, ...]:
