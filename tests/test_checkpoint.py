@@ -1,4 +1,5 @@
 """Checkpoints (pipeline/train/checkpoint.py): atomic publication, pruning, resume resolution, RNG."""
+import hashlib
 import json
 import random
 
@@ -36,7 +37,14 @@ def test_save_publishes_complete_checkpoint_with_train_state(tmp_path, acc):
     mgr = ck.CheckpointManager(tmp_path / "ckpt", acc, keep_last=2)
     path = mgr.save(3, {"step": 3, "epoch": 1, "samples_seen": 12, "mlflow_run_id": "abc"}, "job: x\n")
     assert path.name == "step-00000003"
-    assert (path / "COMPLETE").read_text() == "3\n"
+    marker = json.loads((path / "COMPLETE").read_text())
+    assert marker["step"] == 3
+    # every file of the checkpoint is recorded with its size and sha256 (computed here with hashlib)
+    files = {p.relative_to(path).as_posix() for p in path.rglob("*") if p.is_file() and p.name != "COMPLETE"}
+    assert set(marker["files"]) == files and "train_state.json" in files
+    for rel, rec in marker["files"].items():
+        data = (path / rel).read_bytes()
+        assert rec == {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}, rel
     st = json.loads((path / "train_state.json").read_text())
     assert (st["step"], st["epoch"], st["samples_seen"], st["mlflow_run_id"], st["world_size"]) == (3, 1, 12, "abc", 1)
     assert len(st["rng"]) == 1 and set(st["rng"][0]) >= {"python", "numpy", "torch"}

@@ -1,4 +1,4 @@
-"""Checkpoints: ``accelerator.save_state`` on all ranks, atomically published, last K kept.
+"""Checkpoints: ``accelerator.save_state`` on all ranks, atomically published, checked on load, last K kept.
 
 Layout of ``<run>/checkpoints/``::
 
@@ -6,19 +6,32 @@ Layout of ``<run>/checkpoints/``::
         model.safetensors, optimizer.bin, random_states_<rank>.pkl, ...   (accelerate / DeepSpeed)
         train_state.json      step, epoch, samples seen, RNG per rank, MLflow run id, world size
         config.yaml           the TrainConfig of the run that wrote it
-        COMPLETE              written last; a folder without it is never loaded
+        COMPLETE              written last: JSON {"step", "files": {relative path: {"size", "sha256"}}}
     .tmp-step-00000200/       being written (or left by a killed run: ignored, removed on the next save)
+    damaged-step-00000300/    a published checkpoint whose files no longer match its COMPLETE marker,
+                              set aside by ``--resume auto`` (kept for inspection, never loaded)
+    abandoned-step-00000400/  newer than the checkpoint an explicit ``--resume PATH`` went back to:
+                              set aside so a later ``--resume auto`` continues the new line, not this one
 
 Protocol (every rank calls ``save``; the same collectives on every rank):
 all ranks ``save_state`` into the temp folder -> gather every rank's RNG state on
 rank 0 -> barrier -> rank 0 writes ``train_state.json`` and ``config.yaml``,
-renames the temp folder to ``step-XXXXXXXX`` and writes ``COMPLETE`` last ->
-rank 0 prunes to the last ``keep_last`` -> barrier.  A shared filesystem across
-nodes is assumed (as accelerate's own ``save_state`` does for the weights).
+records the size and sha256 of every file, renames the temp folder to
+``step-XXXXXXXX`` and writes ``COMPLETE`` last -> rank 0 prunes to the last
+``keep_last`` -> barrier.  A shared filesystem across nodes is assumed (as
+accelerate's own ``save_state`` does for the weights).
+
+Why checksums: the COMPLETE marker proves the save finished, not that the bytes
+are still there.  A file truncated or rewritten later (a full disk, a node that
+lost power before the page cache reached the disk, a careless copy) would make
+``load_state`` fail with a raw traceback or, worse, load silently wrong weights.
+``verify`` compares every file with the marker; ``--resume auto`` falls back to
+the newest checkpoint that passes.
 """
 from __future__ import annotations
 
 import base64
+import hashlib
 import json
 import os
 import random
@@ -31,15 +44,27 @@ import numpy as np
 import torch
 
 from pipeline.fileio import write_atomic
+from pipeline.train.errors import UserError
 
 COMPLETE = "COMPLETE"
 TRAIN_STATE = "train_state.json"
 CONFIG = "config.yaml"
+DAMAGED_PREFIX = "damaged-"
+ABANDONED_PREFIX = "abandoned-"
 _STEP_RE = re.compile(r"^step-(\d{8})$")
 
 
-class CheckpointError(RuntimeError):
-    pass
+class CheckpointError(UserError):
+    """A checkpoint cannot be used (missing, incomplete, damaged, another world size); the message names it."""
+
+
+class CheckpointDamaged(CheckpointError):
+    """A published checkpoint's files do not match its COMPLETE marker.  ``path`` the checkpoint, ``file`` the file."""
+
+    def __init__(self, path: Path, file: str, problem: str):
+        self.path = Path(path)
+        self.file = file
+        super().__init__(f"checkpoint {str(path)!r} is damaged: {file} {problem}")
 
 
 # ----------------------------------------------------------------------------- RNG states as JSON
@@ -78,11 +103,77 @@ def restore_rng(state: dict) -> None:
         torch.cuda.set_rng_state_all([_unb64(s) for s in state["cuda"]])
 
 
-# ----------------------------------------------------------------------------- the manager
+# ----------------------------------------------------------------------------- file records
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def file_records(folder: str | os.PathLike) -> dict[str, dict]:
+    """``{relative posix path: {"size": bytes, "sha256": hex}}`` of every file under ``folder``
+    (recursively: DeepSpeed writes sub-folders), the COMPLETE marker excepted."""
+    folder = Path(folder)
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        if p.is_file() and p.name != COMPLETE:
+            out[p.relative_to(folder).as_posix()] = {"size": p.stat().st_size, "sha256": _sha256(p)}
+    return out
+
+
+def read_marker(path: str | os.PathLike) -> dict | None:
+    """The COMPLETE marker's record ``{"step", "files"}``, or None for a marker of the earlier
+    format (the step number alone, no file records)."""
+    text = (Path(path) / COMPLETE).read_text()
+    try:
+        marker = json.loads(text)
+    except json.JSONDecodeError:
+        marker = None
+    if isinstance(marker, dict) and isinstance(marker.get("files"), dict):
+        return marker
+    if text.strip().isdigit():
+        return None
+    raise CheckpointDamaged(Path(path), COMPLETE, "is not a checkpoint marker")
+
+
+def verify(path: str | os.PathLike) -> bool:
+    """Check every file of a published checkpoint against its COMPLETE marker (size, then sha256).
+
+    Raises ``CheckpointDamaged`` naming the first file that is missing or differs.  Returns
+    False for a marker without file records (written before they existed: nothing to check),
+    True when every file matched."""
+    path = Path(path)
+    try:
+        marker = read_marker(path)
+    except OSError as e:
+        raise CheckpointDamaged(path, COMPLETE, f"cannot be read ({e})") from None
+    if marker is None:
+        return False
+    for rel, rec in marker["files"].items():
+        f = path / rel
+        if not f.is_file():
+            raise CheckpointDamaged(path, rel, "is missing")
+        size = f.stat().st_size
+        if size != rec["size"]:
+            raise CheckpointDamaged(path, rel, f"has {size} bytes, the marker records {rec['size']}")
+        if _sha256(f) != rec["sha256"]:
+            raise CheckpointDamaged(path, rel, "does not match the sha256 recorded in the marker")
+    return True
+
+
+# ----------------------------------------------------------------------------- finding checkpoints
 
 
 def checkpoint_name(step: int) -> str:
     return f"step-{step:08d}"
+
+
+def checkpoint_step(path: str | os.PathLike) -> int:
+    m = _STEP_RE.match(Path(path).name)
+    if not m:
+        raise CheckpointError(f"{str(path)!r} is not a checkpoint folder (expected a name like step-00000100)")
+    return int(m.group(1))
 
 
 def is_complete(path: str | os.PathLike) -> bool:
@@ -108,6 +199,33 @@ def latest_complete(root: str | os.PathLike) -> Path | None:
     return done[-1] if done else None
 
 
+def set_aside(path: str | os.PathLike, prefix: str) -> Path:
+    """Rename checkpoint ``path`` to ``<prefix><name>`` beside it (a free name), so that it is never
+    resumed from nor counted by pruning, and nothing in it is lost.  Returns the new path."""
+    path = Path(path)
+    target = path.with_name(prefix + path.name)
+    n = 1
+    while target.exists():
+        target = path.with_name(f"{prefix}{path.name}.{n}")
+        n += 1
+    os.replace(path, target)
+    return target
+
+
+def latest_intact(root: str | os.PathLike) -> tuple[Path | None, list[CheckpointDamaged]]:
+    """The newest published checkpoint whose files match its marker, and the damaged ones newer than
+    it (newest first), for the caller to report and set aside."""
+    damaged = []
+    for p in reversed(list_complete(root)):
+        try:
+            verify(p)
+        except CheckpointDamaged as e:
+            damaged.append(e)
+            continue
+        return p, damaged
+    return None, damaged
+
+
 def read_train_state(path: str | os.PathLike) -> dict:
     path = Path(path)
     if not is_complete(path):
@@ -116,12 +234,13 @@ def read_train_state(path: str | os.PathLike) -> dict:
     try:
         return json.loads((path / TRAIN_STATE).read_text())
     except json.JSONDecodeError as e:
-        raise CheckpointError(f"{str(path / TRAIN_STATE)!r} is not valid JSON: {e}") from None
+        raise CheckpointDamaged(path, TRAIN_STATE, f"is not valid JSON: {e}") from None
 
 
 def resolve_resume(resume: str, checkpoints_dir: str | os.PathLike) -> Path | None:
-    """``""`` -> None; ``"auto"`` -> the newest complete checkpoint in ``checkpoints_dir`` or None;
-    a path -> that checkpoint (must be complete)."""
+    """``""`` -> None; ``"auto"`` -> the newest complete checkpoint in ``checkpoints_dir`` or None
+    (not verified: the trainer uses ``latest_intact``); a path -> that checkpoint, which must be
+    complete and intact (``verify``)."""
     if resume == "":
         return None
     if resume == "auto":
@@ -132,7 +251,19 @@ def resolve_resume(resume: str, checkpoints_dir: str | os.PathLike) -> Path | No
     if not is_complete(path):
         raise CheckpointError(f"--resume {resume!r}: checkpoint is incomplete (missing {COMPLETE} or {TRAIN_STATE}); "
                               f"use an earlier one from {str(path.parent)!r} or --resume auto")
+    verify(path)
     return path
+
+
+def check_world_size(path: str | os.PathLike, state: dict, world_size: int) -> None:
+    ws = state.get("world_size")
+    if ws != world_size:
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} was written with world size {ws}, this run has {world_size}: the data "
+            "position and schedule are per world size, so resume with the same number of processes")
+
+
+# ----------------------------------------------------------------------------- the manager
 
 
 class CheckpointManager:
@@ -171,10 +302,11 @@ class CheckpointManager:
             state["world_size"] = acc.num_processes
             write_atomic(tmp / TRAIN_STATE, json.dumps(state, indent=1))
             write_atomic(tmp / CONFIG, config_yaml)
+            marker = json.dumps({"step": step, "files": file_records(tmp)}, indent=1)
             if final.exists():  # re-saving a step (e.g. the end of a run that just saved it)
                 shutil.rmtree(final)
             os.replace(tmp, final)
-            write_atomic(final / COMPLETE, f"{step}\n")
+            write_atomic(final / COMPLETE, marker)
             self._prune()
         acc.wait_for_everyone()
         return final
@@ -188,15 +320,11 @@ class CheckpointManager:
                 shutil.rmtree(p, ignore_errors=True)
 
     def load(self, path: str | os.PathLike) -> dict:
-        """Restore model/optimizer/scaler (``load_state``) and this rank's RNG; returns the train state.  Collective."""
+        """Restore model/optimizer/scaler (``load_state``) and this rank's RNG; returns the train state.
+        Collective.  The files are expected to have been checked (``verify``) by the caller."""
         path = Path(path)
         state = read_train_state(path)
-        ws = state.get("world_size")
-        if ws != self.accelerator.num_processes:
-            raise CheckpointError(
-                f"checkpoint {str(path)!r} was written with world size {ws}, this run has "
-                f"{self.accelerator.num_processes}: the data position and schedule are per world size, "
-                "so resume with the same number of processes")
+        check_world_size(path, state, self.accelerator.num_processes)
         self.accelerator.load_state(str(path))
         restore_rng(state["rng"][self.accelerator.process_index])
         return state
