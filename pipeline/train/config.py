@@ -107,6 +107,10 @@ class LoopConfig:
     max_consecutive_nonfinite: int = 20  # stop the run after this many skipped steps in a row
     find_unused_parameters: bool = False  # DDP; needed when an ablation leaves parameters unused
     progress_bar: bool = True  # tqdm on the main process
+    # GPU speed knobs, off by default (both run on CPU too, where they gain nothing):
+    channels_last: bool = False  # convolution weights (hence activations) in channels-last memory format
+    compile: bool = False  # torch.compile of the model for training (evaluation runs it uncompiled)
+    compile_backend: str = "inductor"  # torch.compile backend; eager / aot_eager only trace (debugging, tests)
 
 
 @dataclass
@@ -124,7 +128,10 @@ class EvalConfig:
 class CheckpointConfig:
     every_steps: int = 1000  # 0 = only at the end
     keep_last: int = 3
-    resume: str = ""  # "" = fresh run (refuses an existing run folder) | auto | path to a checkpoint
+    # "" = a new run (refuses an existing run folder) | auto (the run folder's newest intact checkpoint;
+    # starts the folder if it does not exist) | path to a checkpoint folder
+    resume: str = ""
+    fork: bool = False  # the run folder is a copy of another run's: continue it in a new MLflow run
 
 
 @dataclass
@@ -154,6 +161,9 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         _validate_trainer_sections(self)
         return self
+
+
+COMPILE_BACKENDS = ("inductor", "aot_eager", "eager", "cudagraphs")
 
 
 def _check(cond: bool, key: str, message: str) -> None:
@@ -195,6 +205,12 @@ def _validate_trainer_sections(cfg: TrainConfig) -> None:
     _check(cfg.eval.vis_error_max > 0, "eval.vis_error_max", "must be > 0")
     _check(cfg.checkpoint.every_steps >= 0, "checkpoint.every_steps", "must be >= 0")
     _check(cfg.checkpoint.keep_last >= 1, "checkpoint.keep_last", "must be >= 1")
+    _check(not (cfg.checkpoint.resume == "auto" and cfg.run == ""), "run",
+           "--resume auto needs the name of the run to continue (--run NAME)")
+    _check(not cfg.checkpoint.fork or cfg.checkpoint.resume != "", "checkpoint.fork",
+           "--fork continues a copied run folder: give --resume auto (or a checkpoint path) with it")
+    _check(cfg.train.compile_backend in COMPILE_BACKENDS, "train.compile_backend",
+           f"must be one of {COMPILE_BACKENDS}, got {cfg.train.compile_backend!r}")
     # Random MobileSAM weights would train the adapter and the semantic loss against noise
     # while looking like the paper's method: refuse instead of warning.
     _check(not (cfg.model.use_sam and cfg.model.sam_encoder == "mobilesam" and cfg.model.sam_checkpoint is None),

@@ -5,14 +5,29 @@ only build the config).  The same code runs under ``python``, ``accelerate
 launch`` with any config of ``jobs/configs/accelerate/`` (DDP or DeepSpeed
 ZeRO-2), on CPU (gloo) or GPU (NCCL).
 
+``run`` builds a ``Training`` (``_setup``: checks, run folder, model, resume,
+MLflow) and calls ``Training.fit``, whose loop reads like its summary::
+
+    while steps remain:
+        train_step            (accum micro-batches, one optimizer step)
+        stop on SIGTERM       (save a checkpoint at this step, exit 143)
+        log / evaluate / save (each every N steps)
+    final evaluation and save
+
 Distributed invariants kept here:
-* every rank runs the same collectives in the same order (loss/finite
-  reduction each micro-step, metric reduction each log interval, evaluation
-  reduce, checkpoint save);
+* every rank runs the same collectives in the same order (one all-reduce per
+  step carrying the non-finite flags, the loss and the stop requests; metric
+  reduction each log interval; evaluation reduce; checkpoint save);
+* every rank takes the same decisions: skip a step, stop on a signal, fail at
+  start-up (an error found on any rank is raised on all of them);
 * every rank sees the same number of batches (the loader guarantees it; the
   trainer checks it across ranks at start-up);
 * only rank 0 writes run-level files and talks to MLflow; the MLflow run id
-  is decided on rank 0 and broadcast (or read from the checkpoint).
+  is decided on rank 0 and broadcast.
+
+Host synchronisation: the train step keeps its bookkeeping (loss sums,
+non-finite flags) on the device and waits for it once per step, for the
+decision that must precede the optimizer step (skip or apply, stop or go on).
 
 Resume is exact on CPU: the learning rate is a pure function of the step, the
 data position is (epoch = step // steps_per_epoch, then the first
@@ -25,11 +40,13 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import itertools
 import json
 import math
 import os
 import signal
 import sys
+import tarfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -38,17 +55,23 @@ from pathlib import Path
 
 import torch
 
-from pipeline.loader import LoaderConfig, build_loader
+from pipeline.loader import STAT_KEYS, LoaderConfig, build_loader
 from pipeline.schema import CAMERA_RINGS
-from pipeline.train.checkpoint import CheckpointError, CheckpointManager, resolve_resume, write_atomic
+from pipeline.fileio import write_atomic
+from pipeline.train.checkpoint import CheckpointManager
 from pipeline.train.config import ConfigError, TrainConfig, check_weight_files, flatten, to_yaml
+from pipeline.train.errors import DataError, UserError
 from pipeline.train.evaluate import evaluate, to_device
+from pipeline.train.run_folder import RunLock, RunPlan, plan_run, write_record
 from pipeline.train.schedule import build_schedule, set_lr
 from pipeline.train.tracking import Tracker, local_artifact_root, resolve_tracking_uri
+from pipeline.writer import ManifestError, read_manifest
 from semismd.losses import LOSS_NAMES, SemiSMDLoss
 from semismd.model import SemiSMD
 
 LOG_KEYS = ("total",) + LOSS_NAMES + tuple(f"weight/{n}" for n in LOSS_NAMES)
+# Config keys that say how a launch starts, not what the run is: not MLflow params, never "changed".
+LAUNCH_KEYS = ("checkpoint.resume", "checkpoint.fork")
 
 
 class MissingShardsError(FileNotFoundError):
@@ -61,12 +84,24 @@ class MissingShardsError(FileNotFoundError):
                          f"jobs/build_shards.py (the job script prints the exact command)")
 
 
+# Errors the user fixes: exit code 2 with one line, no traceback (job_main).
+USER_ERRORS = (UserError, ConfigError, MissingShardsError, ManifestError)
+
+
 class NonFiniteError(RuntimeError):
     pass
 
 
 class RunKilled(BaseException):
-    """SIGTERM during training (reported to MLflow as KILLED, like KeyboardInterrupt)."""
+    """A second SIGTERM before the first was acted on: stop at once, without a checkpoint (MLflow KILLED)."""
+
+
+class _Stopped(Exception):
+    """Raised by ``Training`` once the checkpoint of a SIGTERM has been saved."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+        super().__init__(f"signal {signum}")
 
 
 @dataclass
@@ -74,7 +109,7 @@ class TrainResult:
     """What a finished ``run`` reports (the same on every rank, except ``eval`` vis paths)."""
 
     run_dir: Path
-    status: str
+    status: str  # FINISHED, or KILLED when a SIGTERM stopped the run after saving a checkpoint
     step: int
     epoch: int
     samples_seen: int
@@ -88,6 +123,7 @@ class TrainResult:
     checkpoints: list[Path] = field(default_factory=list)
     resumed_from: Path | None = None
     param_digest: str = ""  # sha256 of this rank's final trainable parameters (equal on all ranks under DDP)
+    signal: int | None = None  # the signal that stopped the run (status KILLED)
 
 
 # ----------------------------------------------------------------------------- accelerator
@@ -143,6 +179,9 @@ def make_accelerator(cfg: TrainConfig):
         gradient_accumulation_steps=cfg.train.grad_accum_steps,
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=cfg.train.find_unused_parameters)],
         step_scheduler_with_optimizer=False,
+        # torch.compile through accelerate (after the DDP wrap, as accelerate orders it); "no" is explicit
+        # so that a launch config's dynamo setting cannot switch it on behind the training config's back
+        dynamo_backend=cfg.train.compile_backend if cfg.train.compile else "no",
     )
     if acc.distributed_type.value == "DEEPSPEED":
         plugin = acc.state.deepspeed_plugin
@@ -161,7 +200,65 @@ def _reset_accelerate_state() -> None:
     GradientState._reset_state()
 
 
-# ----------------------------------------------------------------------------- helpers
+# ----------------------------------------------------------------------------- signals
+
+
+class StopSignal:
+    """SIGTERM (what SLURM and Kubernetes send before a kill) as a request to stop at the next step
+    boundary: the handler only records it; the train step's all-reduce carries it to every rank, so
+    all ranks save the same step and exit.  A second SIGTERM before that raises ``RunKilled`` at once.
+
+    Installed only in the main thread (Python signal handlers run there and nowhere else)."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self.acting = False  # the stop is being carried out: further signals are ignored
+        self._previous = None
+        self._installed = False
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def _handler(self, signum, frame):
+        if self.acting:
+            return
+        if self.signum is not None:
+            raise RunKilled(f"second signal {signum} before the first was acted on")
+        self.signum = signum
+
+    def __enter__(self) -> "StopSignal":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGTERM, self._handler)
+            self._installed = True
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._installed:
+            signal.signal(signal.SIGTERM, self._previous)
+            self._installed = False
+
+
+@contextlib.contextmanager
+def sigterm_deferred():
+    """Block SIGTERM in this thread for the block; one that arrives meanwhile is delivered at its end.
+
+    Around what forks DataLoader workers: they inherit the blocked mask, so the SIGTERM that SLURM
+    sends to every process of the job does not kill them (a dead worker makes torch's SIGCHLD
+    handler raise in the main process at an arbitrary point of a step, before any checkpoint).
+    The workers still end through the loader's shutdown, or when the main process dies (torch's
+    worker watchdog).  Also around evaluation, which the signal would otherwise cut short."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+# ----------------------------------------------------------------------------- collectives
 
 
 def _broadcast(acc, obj):
@@ -174,16 +271,85 @@ def _broadcast(acc, obj):
     return holder[0]
 
 
-def _raise_agreed(acc, message: str | None, exc_type=RuntimeError):
-    """Rank 0's decision to fail, raised on every rank (so no rank waits in a collective)."""
-    message = _broadcast(acc, message)
-    if message:
-        raise exc_type(message)
+def _agreed(acc, fn, *, main_only: bool = False):
+    """``fn()`` on every rank (or rank 0 only, its value broadcast); a user error on any rank is raised on
+    every rank (so none is left waiting in a collective).  Collective."""
+    value, err = None, None
+    if acc.is_main_process or not main_only:
+        try:
+            value = fn()
+        except USER_ERRORS as e:
+            err = e
+    if acc.num_processes > 1:
+        from accelerate.utils import gather_object
+
+        errors = gather_object([None if err is None else str(err)])
+        first = next(((r, m) for r, m in enumerate(errors) if m is not None), None)
+        if first is not None and err is None:
+            raise UserError(first[1] if main_only else f"rank {first[0]}: {first[1]}")
+        if main_only:
+            value = _broadcast(acc, value)
+    if err is not None:
+        raise err
+    return value
+
+
+def _min_over_ranks(acc, t: torch.Tensor) -> torch.Tensor:
+    import torch.distributed as dist
+
+    t = t.clone()
+    dist.all_reduce(t, op=dist.ReduceOp.MIN)
+    return t
+
+
+# ----------------------------------------------------------------------------- checks before anything is written
 
 
 def _check_shards(split: str, path: Path) -> None:
     if not (path / "manifest.json").is_file():
         raise MissingShardsError(split, path)
+
+
+def shard_image_size(shard_dir: str | os.PathLike) -> tuple[int, int]:
+    """(H, W) of a shard set's images, from the JSON metadata of its first readable sample."""
+    shard_dir = Path(shard_dir)
+    manifest = read_manifest(shard_dir)
+    problems = []
+    for entry in manifest["shards"]:
+        if entry["samples"] == 0:
+            continue
+        path = shard_dir / entry["name"]
+        try:
+            with tarfile.open(path, "r|") as tar:
+                for member in tar:
+                    if member.isfile() and member.name.endswith(".json"):
+                        h, w = json.load(tar.extractfile(member))["image_size"]
+                        return int(h), int(w)
+        except (OSError, tarfile.TarError, ValueError, KeyError, TypeError) as e:
+            problems.append(f"{path}: {e}")
+    raise DataError(f"no readable sample metadata in the shards of {str(shard_dir)!r}"
+                    + (f" ({'; '.join(problems)})" if problems else "") + "; check them with "
+                    f"python jobs/build_shards.py verify {shard_dir}")
+
+
+def _check_image_size(split: str, path: Path) -> None:
+    h, w = shard_image_size(path)
+    if h % 32 or w % 32:
+        raise DataError(f"the {split} shards in {str(path)!r} hold {h}x{w} images: the network needs a height and "
+                        f"width that are multiples of 32 (its five levels halve them five times); rebuild the "
+                        f"shards with e.g. --height {max(32, h // 32 * 32)} --width {max(32, w // 32 * 32)}")
+
+
+def _build_loader_checked(cfg: TrainConfig, split: str, path: Path, train: bool, on_gpu: bool, rank: int, world: int):
+    try:
+        return build_loader(_loader_cfg(cfg, path, train, on_gpu), rank=rank, world_size=world)
+    except ManifestError:
+        raise
+    except ValueError as e:  # an incomplete build, an empty shard list, too few shards for ranks x workers
+        raise DataError(f"{split} shards: {e}") from None
+
+
+# ----------------------------------------------------------------------------- small pieces
 
 
 def _fmt_eta(seconds: float) -> str:
@@ -224,23 +390,6 @@ class _Console:
             self.bar.close()
 
 
-@contextlib.contextmanager
-def _sigterm_as_exception():
-    """Turn SIGTERM into ``RunKilled`` in the main thread (MLflow status KILLED, not left RUNNING)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise RunKilled(f"signal {signum}")
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def _loader_cfg(cfg: TrainConfig, path: Path, train: bool, on_gpu: bool) -> LoaderConfig:
     d = cfg.data
     return LoaderConfig(
@@ -261,168 +410,13 @@ def _step_seed(seed: int, step: int, rank: int) -> int:
     return (seed * 1_000_003 + step * 4099 + rank) % (2**63 - 1)
 
 
-# ----------------------------------------------------------------------------- the run
 
-
-def run(cfg: TrainConfig) -> TrainResult:
-    """Train according to ``cfg``; returns a ``TrainResult`` (raises on failure, after marking the
-    MLflow run FAILED, or KILLED for KeyboardInterrupt/SIGTERM).  Call on every rank."""
-    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
-    cfg.validate()
-    acc = make_accelerator(cfg)
-    try:
-        with _sigterm_as_exception():
-            return _run(cfg, acc)
-    finally:
-        _reset_accelerate_state()
-
-
-def _resolve_run_dir(cfg: TrainConfig, acc) -> tuple[Path, Path | None]:
-    """(run folder, checkpoint to resume or None); agreed on rank 0 and broadcast."""
-    decision = None
-    if acc.is_main_process:
-        try:
-            if cfg.checkpoint.resume not in ("", "auto"):
-                ckpt = resolve_resume(cfg.checkpoint.resume, ".")
-                run_dir = ckpt.resolve().parent.parent
-            else:
-                name = cfg.run or datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
-                run_dir = (Path(cfg.runs_dir) / cfg.job / name).resolve()
-                ckpt = resolve_resume(cfg.checkpoint.resume, run_dir / "checkpoints")
-                if ckpt is None and cfg.checkpoint.resume == "" and run_dir.exists() and any(run_dir.iterdir()):
-                    raise FileExistsError(
-                        f"run folder {str(run_dir)!r} already exists: pass --checkpoint.resume auto to continue it, "
-                        f"or choose another --run name")
-            decision = ("ok", str(run_dir), str(ckpt) if ckpt else None)
-        except (CheckpointError, FileExistsError) as e:
-            decision = ("error", f"{type(e).__name__}: {e}", None)
-    decision = _broadcast(acc, decision)
-    if decision[0] == "error":
-        raise RuntimeError(decision[1])
-    return Path(decision[1]), (Path(decision[2]) if decision[2] else None)
-
-
-def _run(cfg: TrainConfig, acc) -> TrainResult:
-    rank, world = acc.process_index, acc.num_processes
-    main = acc.is_main_process
-    on_gpu = acc.device.type == "cuda"
-    is_deepspeed = acc.distributed_type.value == "DEEPSPEED"
-    cameras = list(CAMERA_RINGS[cfg.data.dataset])
-
-    # -- data (checked before anything is written) --------------------------------------------------
-    train_dir, val_dir = cfg.data.train_dir(), cfg.data.val_dir()
-    _check_shards("train", train_dir)
-    need_val = cfg.eval.every_steps > 0 or cfg.eval.at_end
-    if need_val:
-        _check_shards("val", val_dir)
-    check_weight_files(cfg)  # after the shards (whose error prints the builder command), before any write
-    train_loader = build_loader(_loader_cfg(cfg, train_dir, True, on_gpu), rank=rank, world_size=world)
-    val_loader = build_loader(_loader_cfg(cfg, val_dir, False, on_gpu), rank=rank, world_size=world) if need_val else None
-    accum = cfg.train.grad_accum_steps
-    batches = torch.tensor([len(train_loader), -len(train_loader)], device=acc.device)
-    if world > 1:
-        batches = _minmax(acc, batches)  # [min, -max] over ranks
-    if int(batches[0]) != -int(batches[1]):
-        raise RuntimeError(f"ranks disagree on the number of training batches per epoch "
-                           f"(min {int(batches[0])}, max {-int(batches[1])}); the loader must give equal counts")
-    steps_per_epoch = len(train_loader) // accum
-    if steps_per_epoch < 1:
-        raise RuntimeError(f"{len(train_loader)} batches per epoch per rank are fewer than "
-                           f"train.grad_accum_steps={accum}")
-    total_steps = cfg.train.epochs * steps_per_epoch
-    stop_step = min(total_steps, cfg.train.max_steps) if cfg.train.max_steps else total_steps
-    schedule = build_schedule(cfg.optim.lr, steps_per_epoch, cfg.train.epochs, cfg.schedule.warmup_epochs,
-                              cfg.schedule.min_lr_ratio, cfg.schedule.warmup_start_ratio)
-
-    # -- run folder --------------------------------------------------------------------------------
-    run_dir, resume_from = _resolve_run_dir(cfg, acc)
-    ckpt_dir, eval_dir, vis_dir = run_dir / "checkpoints", run_dir / "eval", run_dir / "vis"
-    config_yaml = to_yaml(cfg)
-    if main:
-        for d in (ckpt_dir, eval_dir, vis_dir):
-            d.mkdir(parents=True, exist_ok=True)
-        write_atomic(run_dir / "config.yaml", config_yaml)
-    acc.wait_for_everyone()
-
-    # -- model, optimizer --------------------------------------------------------------------------
-    torch.manual_seed(cfg.train.seed)  # identical initial weights on every rank (DDP also broadcasts them)
-    model = SemiSMD(cfg.model)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt_cls = torch.optim.Adam if cfg.optim.name == "adam" else torch.optim.AdamW
-    optimizer = opt_cls(params, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), eps=cfg.optim.eps,
-                        weight_decay=cfg.optim.weight_decay)
-    model, optimizer = acc.prepare(model, optimizer)
-    core = acc.unwrap_model(model)
-    loss_fn = SemiSMDLoss(cfg.loss)
-    sam = core.sam_features if (cfg.loss.use_semantic and cfg.model.use_sam) else None
-
-    # -- resume ------------------------------------------------------------------------------------
-    ckpt = CheckpointManager(ckpt_dir, acc, keep_last=cfg.checkpoint.keep_last)
-    state = {"step": 0, "epoch": 0, "samples_seen": 0, "nonfinite_total": 0, "consecutive_nonfinite": 0,
-             "mlflow_run_id": None, "tracking_uri": None}
-    if resume_from is not None:
-        loaded = ckpt.load(resume_from)
-        state.update({k: loaded[k] for k in state if k in loaded})
-        if main:
-            print(f"resumed from {resume_from} at step {state['step']} (epoch {state['epoch']})", flush=True)
-            if loaded.get("steps_per_epoch") not in (None, steps_per_epoch):
-                print(f"warning: the checkpoint had {loaded['steps_per_epoch']} steps per epoch, the data now gives "
-                      f"{steps_per_epoch}: the step count continues, but the position in the epoch is not the "
-                      f"one the interrupted run would have reached", flush=True)
-
-    # -- tracking ----------------------------------------------------------------------------------
-    job_dir = run_dir.parent
-    uri, _ = resolve_tracking_uri(cfg.tracking.tracking_uri, job_dir)
-    if state["tracking_uri"] and state["tracking_uri"] != uri and state["mlflow_run_id"]:
-        raise RuntimeError(f"the checkpoint's MLflow run {state['mlflow_run_id']} lives in {state['tracking_uri']!r}, "
-                           f"this run would log to {uri!r}: set MLFLOW_TRACKING_URI (or tracking.tracking_uri) to it")
-    tracker = Tracker(acc, cfg.tracking.enabled, uri, cfg.tracking.experiment or f"semismd-{cfg.data.dataset}",
-                      artifact_root=local_artifact_root(uri))
-    status = "FAILED"
-    result = TrainResult(run_dir=run_dir, status="RUNNING", step=state["step"], epoch=state["epoch"],
-                         samples_seen=state["samples_seen"], steps_per_epoch=steps_per_epoch,
-                         total_steps=total_steps, mlflow_run_id=None, tracking_uri=uri if cfg.tracking.enabled else None,
-                         resumed_from=resume_from)
-    console = None
-    try:
-        run_id = tracker.start(run_name=run_dir.name, resume_run_id=state["mlflow_run_id"],
-                               tags={"job": cfg.job, "dataset": cfg.data.dataset, "run_dir": str(run_dir)})
-        state["mlflow_run_id"] = run_id
-        state["tracking_uri"] = uri if cfg.tracking.enabled else None
-        result.mlflow_run_id = run_id
-        if tracker.is_logger:
-            changed = tracker.log_params(flatten(cfg))
-            if changed:
-                print(f"note: resumed with changed config keys {changed}; MLflow keeps their first values, "
-                      f"the new config is logged as config-step-{state['step']:08d}.yaml", flush=True)
-            tracker.log_text(config_yaml, "config.yaml" if resume_from is None else f"config-step-{state['step']:08d}.yaml")
-            tracker.set_tags({"world_size": world, "distributed_type": acc.distributed_type.value,
-                              "mixed_precision": acc.mixed_precision, "steps_per_epoch": steps_per_epoch,
-                              "total_steps": total_steps})
-        if main:
-            print(f"run folder {run_dir} | world size {world} ({acc.distributed_type.value}, {acc.device}, "
-                  f"precision {acc.mixed_precision}) | {steps_per_epoch} steps/epoch, {total_steps} total, "
-                  f"stopping at {stop_step} | MLflow {uri} run {run_id}", flush=True)
-
-        console = _Console(main, cfg.train.progress_bar, stop_step, state["step"])
-        _loop(cfg, acc, model, core, optimizer, loss_fn, sam, train_loader, val_loader, schedule, ckpt, tracker,
-              console, state, result, stop_step, steps_per_epoch, cameras, config_yaml, eval_dir, vis_dir,
-              is_deepspeed)
-        status = "FINISHED"
-    except (KeyboardInterrupt, RunKilled):
-        status = "KILLED"
-        raise
-    finally:
-        if console is not None:
-            console.close()
-        tracker.end(status)
-        result.status = status
-    result.step, result.epoch, result.samples_seen = state["step"], state["epoch"], state["samples_seen"]
-    result.nonfinite_skipped = state["nonfinite_total"]
-    result.checkpoints = [p for p in sorted(ckpt_dir.glob("step-*")) if (p / "COMPLETE").is_file()]
-    result.param_digest = param_digest(core)
-    acc.wait_for_everyone()
-    return result
+def _to_channels_last(model: torch.nn.Module) -> None:
+    """Convolution weights in channels-last memory format (the convolutions' outputs follow them).
+    ``Module.to(memory_format=...)`` cannot be used: it also converts the STST's 5-D position codes."""
+    for m in model.modules():
+        if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d)):
+            m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
 
 
 def param_digest(model: torch.nn.Module) -> str:
@@ -437,163 +431,6 @@ def param_digest(model: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-def _minmax(acc, t: torch.Tensor) -> torch.Tensor:
-    import torch.distributed as dist
-
-    t = t.clone()
-    dist.all_reduce(t, op=dist.ReduceOp.MIN)
-    return t
-
-
-def _loop(cfg, acc, model, core, optimizer, loss_fn, sam, train_loader, val_loader, schedule, ckpt, tracker,
-          console, state, result, stop_step, steps_per_epoch, cameras, config_yaml, eval_dir, vis_dir,
-          is_deepspeed):
-    world, rank = acc.num_processes, acc.process_index
-    accum = cfg.train.grad_accum_steps
-    device = acc.device
-    per_step_samples = cfg.data.batch_size * accum * world
-    max_norm = cfg.optim.max_grad_norm if cfg.optim.max_grad_norm > 0 else float("inf")
-    params = [p for p in model.parameters() if p.requires_grad]
-    n_keys = len(LOG_KEYS)
-    last_saved = None
-
-    def fresh_window():
-        return {"sums": torch.zeros(n_keys, dtype=torch.float64), "counts": torch.zeros(n_keys, dtype=torch.float64),
-                "steps": 0, "data": 0.0, "compute": 0.0, "t0": time.perf_counter(), "grad_norm": 0.0}
-
-    window = fresh_window()
-    run_t0, run_step0 = time.perf_counter(), state["step"]
-    range_checked = False
-
-    def do_eval(step: int) -> None:
-        res = evaluate(core, val_loader, acc, cameras=cameras, step=step, min_depth=0.1,
-                       max_batches=cfg.eval.max_batches, num_vis=cfg.eval.num_vis, vis_dir=vis_dir,
-                       vis_error_max=cfg.eval.vis_error_max, autocast=acc.autocast)
-        result.eval_metrics = res.metrics
-        if acc.is_main_process:
-            console.line(f"evaluation at step {step}: {res.samples} validation samples "
-                         f"(manifests: {res.expected_samples})\n{res.table}")
-            write_atomic(eval_dir / f"step-{step:08d}.json",
-                         json.dumps({"step": step, "samples": res.samples, "metrics": res.metrics,
-                                     "table": res.table}, indent=1))
-            metrics = dict(res.metrics)
-            metrics["val/samples"] = float(res.samples)
-            tracker.log_metrics(metrics, step)
-            for p in res.vis:
-                tracker.log_artifact(p, f"vis/step-{step:08d}")
-            tracker.log_text(res.table, f"eval/step-{step:08d}.txt")
-
-    def do_save(step: int) -> None:
-        nonlocal last_saved
-        train_state = {k: state[k] for k in ("step", "epoch", "samples_seen", "nonfinite_total",
-                                             "consecutive_nonfinite", "mlflow_run_id", "tracking_uri")}
-        train_state["seed"] = cfg.train.seed
-        train_state["steps_per_epoch"] = steps_per_epoch
-        path = ckpt.save(step, train_state, config_yaml)
-        last_saved = step
-        if acc.is_main_process:
-            console.line(f"checkpoint {path}")
-
-    while state["step"] < stop_step:
-        epoch = state["step"] // steps_per_epoch
-        state["epoch"] = epoch
-        train_loader.set_epoch(epoch)
-        it = iter(train_loader)
-        skip = state["step"] - epoch * steps_per_epoch
-        for _ in range(skip * accum):  # resume mid-epoch: the same batches, in the same order, dropped
-            next(it)
-        for _ in range(skip, steps_per_epoch):
-            step = state["step"]
-            if step >= stop_step:
-                break
-            torch.manual_seed(_step_seed(cfg.train.seed, step, rank))
-            lr = schedule(step)
-            set_lr(optimizer, lr)
-            bad = False
-            step_loss = torch.zeros((), dtype=torch.float64)
-            for _micro in range(accum):
-                t_data = time.perf_counter()
-                batch = next(it)
-                if not range_checked and acc.is_main_process:
-                    _check_depth_range(batch, cfg, console)
-                    range_checked = True
-                batch = to_device(batch, device)
-                t_compute = time.perf_counter()
-                window["data"] += t_compute - t_data
-                with acc.accumulate(model):
-                    outputs = model(batch["images"], batch["K"], batch["E"])
-                    with acc.autocast():
-                        total, terms = loss_fn(outputs, batch, sam)
-                    # [non-finite flag, loss]: one all-reduce; every rank takes the same decision
-                    probe = torch.stack([(~torch.isfinite(total.detach())).double(),
-                                         torch.nan_to_num(total.detach().double(), nan=0.0, posinf=0.0, neginf=0.0)])
-                    probe = acc.reduce(probe.to(device), reduction="sum") if world > 1 else probe
-                    micro_bad = bool(probe[0] > 0)
-                    bad = bad or micro_bad
-                    step_loss += float(probe[1]) / world / accum
-                    if not (is_deepspeed and micro_bad):
-                        # DDP needs the backward on every rank even for a bad step (its reducer expects
-                        # it); NaN gradients are then dropped by zero_grad below.  DeepSpeed steps
-                        # inside backward, so there a bad loss never reaches backward (all ranks agree).
-                        acc.backward(total)
-                    if acc.sync_gradients:
-                        if not bad:
-                            norm = acc.clip_grad_norm_(params, max_norm)  # None under DeepSpeed before its 1st step
-                            norm_ok = norm is None or math.isfinite(float(norm))
-                            if norm is not None and norm_ok:
-                                window["grad_norm"] = max(window["grad_norm"], float(norm))
-                            if acc.scaler is not None:
-                                # fp16: the GradScaler skips an overflowing update itself and lowers the scale
-                                optimizer.step()
-                                bad = acc.optimizer_step_was_skipped
-                            elif norm_ok or is_deepspeed:
-                                optimizer.step()  # (DeepSpeed already stepped inside backward; this is a no-op)
-                            else:
-                                bad = True  # grads are all-reduced, so every rank sees the same norm
-                        optimizer.zero_grad(set_to_none=True)
-                for i, k in enumerate(LOG_KEYS):
-                    v = terms.get(k)
-                    if torch.is_tensor(v) and v.numel() == 1 and bool(torch.isfinite(v)):
-                        window["sums"][i] += float(v)
-                        window["counts"][i] += 1
-                window["compute"] += time.perf_counter() - t_compute
-            if bad:
-                state["nonfinite_total"] += 1
-                state["consecutive_nonfinite"] += 1
-                if acc.is_main_process:
-                    console.line(f"step {step}: non-finite loss or gradient, step skipped "
-                                 f"({state['consecutive_nonfinite']} in a row, {state['nonfinite_total']} in total)")
-                tracker.log_metrics({"train/nonfinite_skipped": state["nonfinite_total"]}, step)
-                if state["consecutive_nonfinite"] >= cfg.train.max_consecutive_nonfinite:
-                    raise NonFiniteError(
-                        f"{state['consecutive_nonfinite']} consecutive steps had a non-finite loss or gradient "
-                        f"(last at step {step}, lr {lr:.3g}); stopping. Lower optim.lr, check the data "
-                        f"(loader stats), or raise train.max_consecutive_nonfinite")
-            else:
-                state["consecutive_nonfinite"] = 0
-            result.losses.append(float(step_loss) if not bad else float("nan"))
-            state["step"] = step + 1
-            state["samples_seen"] += per_step_samples
-            window["steps"] += 1
-            console.update()
-            step = state["step"]
-
-            if step % cfg.train.log_every == 0 or step == stop_step:
-                _log_window(cfg, acc, tracker, console, window, train_loader, state, lr, stop_step,
-                            per_step_samples, run_t0, run_step0)
-                window = fresh_window()
-            if cfg.eval.every_steps and step % cfg.eval.every_steps == 0 and val_loader is not None and step < stop_step:
-                do_eval(step)
-            if cfg.checkpoint.every_steps and step % cfg.checkpoint.every_steps == 0 and step < stop_step:
-                do_save(step)
-        del it
-
-    if val_loader is not None and cfg.eval.at_end:
-        do_eval(state["step"])
-    if last_saved != state["step"]:
-        do_save(state["step"])
-
-
 def _check_depth_range(batch: dict, cfg, console) -> None:
     """Warn when the shards' depth range (used by the losses and metrics) is not the model's output range."""
     dr = batch["depth_range"]
@@ -603,42 +440,514 @@ def _check_depth_range(batch: dict, cfg, console) -> None:
                      f"[{cfg.model.min_depth:g}, {cfg.model.max_depth:g}] m (model.min_depth / model.max_depth)")
 
 
-def _log_window(cfg, acc, tracker, console, window, train_loader, state, lr, stop_step, per_step_samples,
-                run_t0, run_step0):
-    """Reduce the interval's loss sums and loader counters over ranks (one collective); rank 0 logs."""
-    from pipeline.loader import STAT_KEYS
+# ----------------------------------------------------------------------------- the run
 
-    stats = torch.tensor([float(train_loader.stats_total.get(k, 0)) for k in STAT_KEYS], dtype=torch.float64)
-    times = torch.tensor([window["data"], window["compute"]], dtype=torch.float64)
-    vec = torch.cat([window["sums"], window["counts"], stats, times]).to(acc.device)
-    if acc.num_processes > 1:
-        vec = acc.reduce(vec, reduction="sum")
-    vec = vec.cpu()
-    n = len(LOG_KEYS)
-    sums, counts = vec[:n], vec[n:2 * n]
-    stat_vals = vec[2 * n:2 * n + len(STAT_KEYS)]
-    data_t, compute_t = (vec[-2:] / acc.num_processes).tolist()
-    if not acc.is_main_process:
-        return
-    elapsed = time.perf_counter() - window["t0"]
-    steps = max(1, window["steps"])
-    sps = steps * per_step_samples / max(elapsed, 1e-9)
-    done = state["step"] - run_step0
-    eta = (stop_step - state["step"]) * (time.perf_counter() - run_t0) / max(done, 1)
-    metrics = {"train/lr": lr, "train/samples_per_s": sps, "train/data_time_s": data_t / steps,
-               "train/compute_time_s": compute_t / steps, "train/epoch": state["epoch"],
-               "train/samples_seen": state["samples_seen"], "train/nonfinite_skipped": state["nonfinite_total"],
-               "train/grad_norm_max": window["grad_norm"]}
-    for i, k in enumerate(LOG_KEYS):
-        if counts[i] > 0:
-            metrics[f"train/{'loss' if k == 'total' else k}"] = float(sums[i] / counts[i])
-    for k, v in zip(STAT_KEYS, stat_vals.tolist()):
-        metrics[f"data/{k}"] = v
-    tracker.log_metrics(metrics, state["step"])
-    losses = " ".join(f"{k} {metrics[f'train/{k}']:.4f}" for k in LOSS_NAMES if f"train/{k}" in metrics)
-    console.line(f"step {state['step']}/{stop_step} | epoch {state['epoch']} | {sps:.2f} samples/s | "
-                 f"data {data_t / steps:.3f}s compute {compute_t / steps:.3f}s | lr {lr:.3e} | "
-                 f"loss {metrics.get('train/loss', float('nan')):.4f} {losses} | ETA {_fmt_eta(eta)}")
+
+@dataclass
+class TrainState:
+    """The counters a checkpoint carries (``train_state.json``) besides the weights and RNG."""
+
+    step: int = 0  # optimizer steps taken
+    epoch: int = 0
+    samples_seen: int = 0  # over all ranks
+    nonfinite_total: int = 0
+    consecutive_nonfinite: int = 0
+    mlflow_run_id: str | None = None
+    tracking_uri: str | None = None
+
+    KEYS = ("step", "epoch", "samples_seen", "nonfinite_total", "consecutive_nonfinite", "mlflow_run_id",
+            "tracking_uri")
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.KEYS}
+
+    def update(self, saved: dict) -> None:
+        for k in self.KEYS:
+            if k in saved:
+                setattr(self, k, saved[k])
+
+
+@dataclass
+class StepOutcome:
+    """What one train step did, as every rank agreed: ``loss`` (mean over micro-batches and ranks, NaN when
+    skipped), ``skipped`` (a non-finite loss or gradient: no update), ``stop`` (some rank got SIGTERM)."""
+
+    loss: float
+    skipped: bool
+    stop: bool
+    lr: float
+
+
+class _Window:
+    """One log interval's loss sums and counts (on the device: no host sync per micro-step) and timers."""
+
+    def __init__(self, device: torch.device):
+        n = len(LOG_KEYS)
+        self.sums = torch.zeros(n, dtype=torch.float64, device=device)
+        self.counts = torch.zeros(n, dtype=torch.float64, device=device)
+        self.steps = 0
+        self.data_time = 0.0
+        self.compute_time = 0.0
+        self.grad_norm_max = 0.0
+        self.t0 = time.perf_counter()
+
+    def add(self, terms: dict) -> None:
+        """Add one micro-batch's loss terms; a term absent or non-finite is not counted.  Only device
+        operations (a Python-list mask would be a host-to-device copy, which waits for the device)."""
+        for i, k in enumerate(LOG_KEYS):
+            v = terms.get(k)
+            if torch.is_tensor(v) and v.numel() == 1:
+                v = v.detach().reshape(()).to(self.sums)
+                ok = torch.isfinite(v)
+                self.sums[i] += torch.where(ok, v, 0.0)
+                self.counts[i] += ok.to(self.counts)
+
+
+class Training:
+    """One training run: its state (model, optimizer, loaders, tracker, step counters), the train step
+    and the periodic actions.  Built by ``_setup``; ``fit`` is the loop.  Methods that say "collective"
+    run on every rank in the same order."""
+
+    def __init__(self, *, cfg: TrainConfig, acc, stop: StopSignal, plan: RunPlan, train_loader, val_loader,
+                 steps_per_epoch: int, total_steps: int, stop_step: int, schedule, model, core, optimizer, loss_fn,
+                 sam, ckpt: CheckpointManager, tracker: Tracker, state: TrainState, result: TrainResult):
+        self.cfg, self.acc, self.stop, self.plan = cfg, acc, stop, plan
+        self.run_dir, self.resume_from = plan.run_dir, plan.resume_from
+        self.cameras = list(CAMERA_RINGS[cfg.data.dataset])
+        self.train_loader, self.val_loader = train_loader, val_loader  # val_loader None: no evaluation
+        self.steps_per_epoch, self.total_steps, self.stop_step = steps_per_epoch, total_steps, stop_step
+        self.schedule = schedule  # lr = schedule(step)
+        self.model = model  # prepared (DDP / DeepSpeed / compiled): the training forward
+        self.core = core  # the plain SemiSMD module: evaluation, SAM features, parameter digest
+        self.optimizer, self.loss_fn, self.sam = optimizer, loss_fn, sam
+        self.ckpt, self.tracker = ckpt, tracker
+        self.state, self.result = state, result  # step counters (checkpointed); what run() returns
+        self.config_yaml = to_yaml(cfg)
+        self.console = _Console(False, False, 0, 0)  # the real one once the MLflow run is open
+        self.rank, self.world = acc.process_index, acc.num_processes
+        self.main = acc.is_main_process
+        self.device = acc.device
+        self.is_deepspeed = acc.distributed_type.value == "DEEPSPEED"
+        self.accum = cfg.train.grad_accum_steps
+        self.per_step_samples = cfg.data.batch_size * self.accum * self.world
+        self.max_norm = cfg.optim.max_grad_norm if cfg.optim.max_grad_norm > 0 else float("inf")
+        self.params = [p for p in model.parameters() if p.requires_grad]
+        self.window = _Window(self.device)
+        self.last_saved = state.step if plan.resume_from is not None else None
+        self.run_t0, self.run_step0 = time.perf_counter(), state.step
+        self.range_checked = False
+        self.last_lr = schedule(state.step)
+
+    # -- the loop ----------------------------------------------------------------------------------
+
+    def fit(self) -> None:
+        """Train from the current step to ``stop_step``, then evaluate and save.  Raises ``_Stopped`` after
+        saving when a SIGTERM arrived.  Collective."""
+        while self.state.step < self.stop_step:
+            batches = self._epoch_batches()
+            epoch_end = (self.state.epoch + 1) * self.steps_per_epoch
+            while self.state.step < min(epoch_end, self.stop_step):
+                outcome = self.train_step(batches)
+                self._account(outcome)
+                step = self.state.step
+                if outcome.stop:
+                    self._stop(step)
+                if step % self.cfg.train.log_every == 0 or step == self.stop_step:
+                    self._log(step, outcome.lr)
+                if self._due(self.cfg.eval.every_steps, step) and self.val_loader is not None:
+                    with sigterm_deferred():
+                        self._evaluate(step)
+                if self._due(self.cfg.checkpoint.every_steps, step):
+                    self._save(step)
+            del batches
+        step = self.state.step
+        if self._any_rank(self.stop.requested):  # before the final evaluation, which may be long
+            self._stop(step)
+        if self.val_loader is not None and self.cfg.eval.at_end:
+            with sigterm_deferred():
+                self._evaluate(step)
+        if self.last_saved != step:
+            self._save(step)
+
+    def _due(self, every: int, step: int) -> bool:
+        return bool(every) and step % every == 0 and step < self.stop_step
+
+    def _epoch_batches(self):
+        """An iterator over this epoch's micro-batches, positioned at the current step (on resume the
+        epoch's earlier batches are drawn and dropped: the loader's order depends on seed and epoch only)."""
+        self.state.epoch = self.state.step // self.steps_per_epoch
+        self.train_loader.set_epoch(self.state.epoch)
+        it = iter(self.train_loader)
+        with sigterm_deferred():  # the loader's workers fork at its first batch
+            first = next(it)
+        it = itertools.chain([first], it)
+        for _ in range((self.state.step - self.state.epoch * self.steps_per_epoch) * self.accum):
+            next(it)
+        return it
+
+    # -- one step ----------------------------------------------------------------------------------
+
+    def train_step(self, batches) -> StepOutcome:
+        """One optimizer step over ``accum`` micro-batches.  The ranks agree on the outcome through one
+        all-reduce, and the host waits for the device once, for that decision.  Collective."""
+        step = self.state.step
+        torch.manual_seed(_step_seed(self.cfg.train.seed, step, self.rank))
+        lr = self.last_lr = self.schedule(step)
+        set_lr(self.optimizer, lr)
+        nonfinite = torch.zeros((), dtype=torch.float64, device=self.device)  # micro-batches with a bad loss
+        loss_sum = torch.zeros((), dtype=torch.float64, device=self.device)
+        norm = None
+        ds_bad = False
+        for _ in range(self.accum):
+            t_data = time.perf_counter()
+            batch = next(batches)
+            if not self.range_checked and self.main:
+                _check_depth_range(batch, self.cfg, self.console)
+                self.range_checked = True
+            batch = to_device(batch, self.device)
+            t_compute = time.perf_counter()
+            self.window.data_time += t_compute - t_data
+            with self.acc.accumulate(self.model):
+                outputs = self.model(batch["images"], batch["K"], batch["E"])
+                with self.acc.autocast():
+                    total, terms = self.loss_fn(outputs, batch, self.sam)
+                finite = torch.isfinite(total.detach())
+                nonfinite += (~finite).double()
+                loss_sum += torch.where(finite, total.detach().double(), 0.0)
+                self.window.add(terms)
+                if self.is_deepspeed:
+                    # DeepSpeed steps inside backward, so a bad loss must never reach it: the ranks agree
+                    # before every backward (a host sync per micro-batch, on this path only).
+                    ds_bad = ds_bad or self._any_rank(not bool(finite))
+                    if not ds_bad:
+                        self.acc.backward(total)
+                else:
+                    # DDP needs the backward on every rank even for a bad loss (its reducer expects it);
+                    # the NaN gradients are dropped by zero_grad below.
+                    self.acc.backward(total)
+                if self.acc.sync_gradients and not ds_bad:
+                    norm = self.acc.clip_grad_norm_(self.params, self.max_norm)  # None under DeepSpeed before its 1st step
+            self.window.compute_time += time.perf_counter() - t_compute
+        # One all-reduce: [bad micro-batches, loss sum, ranks asking to stop, non-finite gradient norm].
+        # DDP all-reduced the gradients, so the norm is the same on every rank; it is reduced all the same
+        # so that the decision provably is.
+        norm_t = (torch.as_tensor(norm, dtype=torch.float64, device=self.device).reshape(())
+                  if norm is not None else torch.zeros((), dtype=torch.float64, device=self.device))
+        stop = loss_sum.new_full((), 1.0 if self.stop.requested else 0.0)  # a fill, not a host-to-device copy
+        probe = torch.stack([nonfinite, loss_sum, stop, (~torch.isfinite(norm_t)).double()])
+        if self.world > 1:
+            probe = self.acc.reduce(probe, reduction="sum")
+        bad_loss, loss, stops, bad_norm, norm_v = torch.cat([probe, norm_t.reshape(1)]).tolist()  # the host sync
+        skipped = ds_bad or bad_loss > 0 or (bad_norm > 0 and not self.is_deepspeed)
+        if not skipped and not self.is_deepspeed:
+            self.optimizer.step()
+            if self.acc.scaler is not None:  # fp16: the GradScaler skipped an overflowing update itself
+                skipped = self.acc.optimizer_step_was_skipped
+        elif self.is_deepspeed:
+            self.optimizer.step()  # a no-op: DeepSpeed stepped inside backward
+        self.optimizer.zero_grad(set_to_none=True)
+        if not skipped and math.isfinite(norm_v):
+            self.window.grad_norm_max = max(self.window.grad_norm_max, norm_v)
+        return StepOutcome(loss=float("nan") if skipped else loss / self.world / self.accum, skipped=skipped,
+                           stop=stops > 0, lr=lr)
+
+    def _account(self, outcome: StepOutcome) -> None:
+        """Advance the counters after a step; count skipped steps and stop after too many in a row."""
+        st = self.state
+        step = st.step
+        if outcome.skipped:
+            st.nonfinite_total += 1
+            st.consecutive_nonfinite += 1
+            if self.main:
+                self.console.line(f"step {step}: non-finite loss or gradient, step skipped "
+                                  f"({st.consecutive_nonfinite} in a row, {st.nonfinite_total} in total)")
+            self.tracker.log_metrics({"train/nonfinite_skipped": st.nonfinite_total}, step)
+            if st.consecutive_nonfinite >= self.cfg.train.max_consecutive_nonfinite:
+                raise NonFiniteError(
+                    f"{st.consecutive_nonfinite} consecutive steps had a non-finite loss or gradient "
+                    f"(last at step {step}, lr {outcome.lr:.3g}); stopping. Lower optim.lr, check the data "
+                    f"(loader stats), or raise train.max_consecutive_nonfinite")
+        else:
+            st.consecutive_nonfinite = 0
+        self.result.losses.append(outcome.loss)
+        st.step = step + 1
+        st.samples_seen += self.per_step_samples
+        self.window.steps += 1
+        self.console.update()
+
+    def _any_rank(self, flag: bool) -> bool:
+        """Whether ``flag`` is true on any rank.  Collective (one all-reduce and a host sync)."""
+        t = torch.full((), 1.0 if flag else 0.0, device=self.device)
+        if self.world > 1:
+            t = self.acc.reduce(t, reduction="sum")
+        return bool(t.item() > 0)
+
+    # -- the periodic actions ----------------------------------------------------------------------
+
+    def _log(self, step: int, lr: float) -> None:
+        """Reduce the interval's loss sums and loader counters over ranks (one collective); rank 0 logs
+        them to MLflow (held until the next checkpoint, tracking.py) and prints the console line."""
+        w = self.window
+        self.window = _Window(self.device)
+        stats = torch.tensor([float(self.train_loader.stats_total.get(k, 0)) for k in STAT_KEYS], dtype=torch.float64)
+        times = torch.tensor([w.data_time, w.compute_time], dtype=torch.float64)
+        vec = torch.cat([w.sums, w.counts, stats.to(self.device), times.to(self.device)])
+        if self.world > 1:
+            vec = self.acc.reduce(vec, reduction="sum")
+        vec = vec.cpu()
+        if not self.main:
+            return
+        n = len(LOG_KEYS)
+        sums, counts = vec[:n], vec[n:2 * n]
+        stat_vals = vec[2 * n:2 * n + len(STAT_KEYS)]
+        data_t, compute_t = (vec[-2:] / self.world).tolist()
+        elapsed = time.perf_counter() - w.t0
+        steps = max(1, w.steps)
+        sps = steps * self.per_step_samples / max(elapsed, 1e-9)
+        done = step - self.run_step0
+        eta = (self.stop_step - step) * (time.perf_counter() - self.run_t0) / max(done, 1)
+        st = self.state
+        metrics = {"train/lr": lr, "train/samples_per_s": sps, "train/data_time_s": data_t / steps,
+                   "train/compute_time_s": compute_t / steps, "train/epoch": st.epoch,
+                   "train/samples_seen": st.samples_seen, "train/nonfinite_skipped": st.nonfinite_total,
+                   "train/grad_norm_max": w.grad_norm_max}
+        for i, k in enumerate(LOG_KEYS):
+            if counts[i] > 0:
+                metrics[f"train/{'loss' if k == 'total' else k}"] = float(sums[i] / counts[i])
+        for k, v in zip(STAT_KEYS, stat_vals.tolist()):
+            metrics[f"data/{k}"] = v
+        self.tracker.log_metrics(metrics, step)
+        losses = " ".join(f"{k} {metrics[f'train/{k}']:.4f}" for k in LOSS_NAMES if f"train/{k}" in metrics)
+        self.console.line(f"step {step}/{self.stop_step} | epoch {st.epoch} | {sps:.2f} samples/s | "
+                          f"data {data_t / steps:.3f}s compute {compute_t / steps:.3f}s | lr {lr:.3e} | "
+                          f"loss {metrics.get('train/loss', float('nan')):.4f} {losses} | ETA {_fmt_eta(eta)}")
+
+    def _evaluate(self, step: int) -> None:
+        """Evaluate on the validation shards; rank 0 writes eval/step-*.json and logs the metrics.  Collective."""
+        acc, cfg = self.acc, self.cfg
+        res = evaluate(self.core, self.val_loader, acc, cameras=self.cameras, step=step, min_depth=0.1,
+                       max_batches=cfg.eval.max_batches, num_vis=cfg.eval.num_vis, vis_dir=self.run_dir / "vis",
+                       vis_error_max=cfg.eval.vis_error_max, autocast=acc.autocast)
+        self.result.eval_metrics = res.metrics
+        if acc.is_main_process:
+            self.console.line(f"evaluation at step {step}: {res.samples} validation samples "
+                              f"(manifests: {res.expected_samples})\n{res.table}")
+            write_atomic(self.run_dir / "eval" / f"step-{step:08d}.json",
+                         json.dumps({"step": step, "samples": res.samples, "metrics": res.metrics,
+                                     "table": res.table}, indent=1))
+            metrics = dict(res.metrics)
+            metrics["val/samples"] = float(res.samples)
+            self.tracker.log_metrics(metrics, step)
+            for p in res.vis:
+                self.tracker.log_artifact(p, f"vis/step-{step:08d}")
+            self.tracker.log_text(res.table, f"eval/step-{step:08d}.txt")
+
+    def _save(self, step: int) -> None:
+        """Checkpoint ``step`` (collective), then send MLflow the metrics it made durable."""
+        train_state = self.state.to_dict()
+        train_state["seed"] = self.cfg.train.seed
+        train_state["steps_per_epoch"] = self.steps_per_epoch
+        path = self.ckpt.save(step, train_state, self.config_yaml)
+        self.last_saved = step
+        self.tracker.flush()
+        if self.main:
+            self.console.line(f"checkpoint {path}")
+
+    def _stop(self, step: int) -> None:
+        """Every rank saw a stop request after ``step``: log the open interval, save, raise ``_Stopped``."""
+        self.stop.acting = True
+        signum = self.stop.signum or signal.SIGTERM  # the rank that got it knows; the others stop with it
+        if self.main:
+            self.console.line(f"{signal.Signals(signum).name}: saving a checkpoint at step {step} and stopping")
+        if self.window.steps:
+            self._log(step, self.last_lr)
+        if self.last_saved != step:
+            self._save(step)
+        raise _Stopped(int(signum))
+
+
+# ----------------------------------------------------------------------------- setting a run up
+
+
+def run(cfg: TrainConfig) -> TrainResult:
+    """Train according to ``cfg``; call on every rank.  Returns a ``TrainResult`` with status FINISHED,
+    or KILLED when a SIGTERM stopped it after saving a checkpoint.  Raises on failure (after marking
+    the MLflow run FAILED, or KILLED for KeyboardInterrupt), and raises the errors of ``USER_ERRORS``
+    before writing anything."""
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    cfg.validate()
+    acc = make_accelerator(cfg)
+    try:
+        with StopSignal() as stop, contextlib.ExitStack() as cleanup:  # cleanup: releases the run folder's lock
+            return _train(_setup(cfg, acc, stop, cleanup))
+    finally:
+        _reset_accelerate_state()
+
+
+def _job_dir(cfg: TrainConfig) -> Path:
+    """The folder above the run folder (home of the default MLflow store)."""
+    if cfg.checkpoint.resume not in ("", "auto"):
+        return Path(cfg.checkpoint.resume).resolve().parent.parent.parent
+    return (Path(cfg.runs_dir) / cfg.job).resolve()
+
+
+def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStack) -> Training:
+    """Everything before the first step, ordered so that every error a user can fix comes before any write:
+
+    1. data and weight files, on every rank (an error on one rank is raised on all);
+    2. the run folder: rank 0 takes its lock and decides folder, checkpoint and MLflow run (broadcast);
+    3. model, optimizer, and the checkpoint's state (collective).
+    The MLflow run, ``run.json`` and ``config.yaml`` are written by ``Training.open_run``."""
+    rank, world, main = acc.process_index, acc.num_processes, acc.is_main_process
+    on_gpu = acc.device.type == "cuda"
+    train_dir, val_dir = cfg.data.train_dir(), cfg.data.val_dir()
+    need_val = cfg.eval.every_steps > 0 or cfg.eval.at_end
+
+    # -- 1. data -----------------------------------------------------------------------------------
+    def check_data():
+        _check_shards("train", train_dir)
+        if need_val:
+            _check_shards("val", val_dir)
+        check_weight_files(cfg)  # after the shards (whose error prints the builder command)
+        _check_image_size("train", train_dir)
+        if need_val:
+            _check_image_size("val", val_dir)
+        train = _build_loader_checked(cfg, "train", train_dir, True, on_gpu, rank, world)
+        val = _build_loader_checked(cfg, "val", val_dir, False, on_gpu, rank, world) if need_val else None
+        return train, val
+
+    train_loader, val_loader = _agreed(acc, check_data)
+    accum = cfg.train.grad_accum_steps
+    batches = torch.tensor([len(train_loader), -len(train_loader)], device=acc.device)
+    if world > 1:
+        batches = _min_over_ranks(acc, batches)  # [min, -max] over ranks
+    if int(batches[0]) != -int(batches[1]):
+        raise RuntimeError(f"ranks disagree on the number of training batches per epoch "
+                           f"(min {int(batches[0])}, max {-int(batches[1])}); the loader must give equal counts")
+    steps_per_epoch = len(train_loader) // accum
+    if steps_per_epoch < 1:
+        raise DataError(f"{len(train_loader)} batches per epoch per rank are fewer than "
+                        f"train.grad_accum_steps={accum}")
+    total_steps = cfg.train.epochs * steps_per_epoch
+    stop_step = min(total_steps, cfg.train.max_steps) if cfg.train.max_steps else total_steps
+    schedule = build_schedule(cfg.optim.lr, steps_per_epoch, cfg.train.epochs, cfg.schedule.warmup_epochs,
+                              cfg.schedule.min_lr_ratio, cfg.schedule.warmup_start_ratio)
+
+    # -- 2. run folder (rank 0 decides, under the folder's lock) ------------------------------------
+    uri, default_store = resolve_tracking_uri(cfg.tracking.tracking_uri, _job_dir(cfg))
+    tracking_uri = uri if cfg.tracking.enabled else None
+    tracker = Tracker(acc, cfg.tracking.enabled, uri, cfg.tracking.experiment or f"semismd-{cfg.data.dataset}",
+                      artifact_root=local_artifact_root(uri))
+
+    def decide() -> RunPlan:
+        plan, lock = plan_run(runs_dir=cfg.runs_dir, job=cfg.job,
+                              run=cfg.run or datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S"),
+                              resume=cfg.checkpoint.resume, fork=cfg.checkpoint.fork, world_size=world,
+                              tracking_uri=tracking_uri, default_store=default_store)
+        cleanup.callback(lock.release)  # held until run() returns; the OS releases it if the process dies
+        if plan.mlflow_run_id:
+            tracker.check_resumable(plan.mlflow_run_id)
+        return plan
+
+    plan = _agreed(acc, decide, main_only=True)
+    if main:
+        for line in plan.notes:
+            print(line, flush=True)
+
+    # -- 3. model, optimizer, checkpoint -----------------------------------------------------------
+    torch.manual_seed(cfg.train.seed)  # identical initial weights on every rank (DDP also broadcasts them)
+    model = SemiSMD(cfg.model)
+    if cfg.train.channels_last:
+        _to_channels_last(model)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt_cls = torch.optim.Adam if cfg.optim.name == "adam" else torch.optim.AdamW
+    optimizer = opt_cls(params, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), eps=cfg.optim.eps,
+                        weight_decay=cfg.optim.weight_decay)
+    model, optimizer = acc.prepare(model, optimizer)  # compiled here when train.compile is on
+    core = acc.unwrap_model(model, keep_torch_compile=False)  # evaluation runs the plain module
+    ckpt = CheckpointManager(plan.run_dir / "checkpoints", acc, keep_last=cfg.checkpoint.keep_last)
+    state = TrainState()
+    if plan.resume_from is not None:
+        loaded = ckpt.load(plan.resume_from)
+        state.update(loaded)
+        if main:
+            print(f"resumed from {plan.resume_from} at step {state.step} (epoch {state.epoch})", flush=True)
+            if loaded.get("steps_per_epoch") not in (None, steps_per_epoch):
+                print(f"warning: the checkpoint had {loaded['steps_per_epoch']} steps per epoch, the data now gives "
+                      f"{steps_per_epoch}: the step count continues, but the position in the epoch is not the "
+                      f"one the interrupted run would have reached", flush=True)
+    result = TrainResult(run_dir=plan.run_dir, status="RUNNING", step=state.step, epoch=state.epoch,
+                         samples_seen=state.samples_seen, steps_per_epoch=steps_per_epoch, total_steps=total_steps,
+                         mlflow_run_id=None, tracking_uri=tracking_uri, resumed_from=plan.resume_from)
+    return Training(cfg=cfg, acc=acc, stop=stop, plan=plan, train_loader=train_loader, val_loader=val_loader,
+                    steps_per_epoch=steps_per_epoch, total_steps=total_steps, stop_step=stop_step, schedule=schedule,
+                    model=model, core=core, optimizer=optimizer, loss_fn=SemiSMDLoss(cfg.loss),
+                    sam=core.sam_features if (cfg.loss.use_semantic and cfg.model.use_sam) else None,
+                    ckpt=ckpt, tracker=tracker, state=state, result=result)
+
+
+def _open_run(t: Training) -> None:
+    """Open the MLflow run (or re-open it), write run.json and config.yaml, log params and tags (rank 0).
+    Collective (the run id is broadcast)."""
+    cfg, acc, plan, tracker = t.cfg, t.acc, t.plan, t.tracker
+    tags = {"job": cfg.job, "dataset": cfg.data.dataset, "run_dir": str(t.run_dir)}
+    if plan.forked_from is not None:
+        tags.update({"forked_from_run_id": plan.forked_from.get("mlflow_run_id"),
+                     "forked_from_run_dir": plan.forked_from["run_dir"], "forked_at_step": t.state.step})
+    run_id = tracker.start(run_name=t.run_dir.name, resume_run_id=plan.mlflow_run_id, tags=tags)
+    t.state.mlflow_run_id, t.state.tracking_uri = run_id, t.result.tracking_uri
+    t.result.mlflow_run_id = run_id
+    if t.main:
+        for d in ("checkpoints", "eval", "vis"):
+            (t.run_dir / d).mkdir(parents=True, exist_ok=True)
+        write_record(t.run_dir, {**plan.record, "mlflow_run_id": run_id})
+        write_atomic(t.run_dir / "config.yaml", t.config_yaml)
+    if tracker.is_logger:
+        step = t.state.step
+        if plan.mlflow_run_id is not None:  # an existing MLflow run continues: a resume, or a restart at 0
+            logged = tracker.record_resume(step, str(t.resume_from) if t.resume_from else None)
+            if logged is not None:
+                print(f"note: MLflow run {run_id} already holds metrics up to step {logged} (logged before the "
+                      f"run stopped behind them): steps {step + 1}..{logged} are logged again; "
+                      f"pipeline.train.tracking.metric_history keeps the latest value per step", flush=True)
+        changed = tracker.log_params({k: v for k, v in flatten(cfg).items() if k not in LAUNCH_KEYS})
+        if changed:
+            print(f"note: resumed with changed config keys {changed}; MLflow keeps their first values, "
+                  f"the new config is logged as config-step-{step:08d}.yaml", flush=True)
+        tracker.log_text(t.config_yaml, "config.yaml" if plan.mlflow_run_id is None else f"config-step-{step:08d}.yaml")
+        tracker.set_tags({"world_size": t.world, "distributed_type": acc.distributed_type.value,
+                          "mixed_precision": acc.mixed_precision, "steps_per_epoch": t.steps_per_epoch,
+                          "total_steps": t.total_steps})
+    if t.main:
+        print(f"run folder {t.run_dir} | world size {t.world} ({acc.distributed_type.value}, {acc.device}, "
+              f"precision {acc.mixed_precision}) | {t.steps_per_epoch} steps/epoch, {t.total_steps} total, "
+              f"stopping at {t.stop_step} | MLflow {tracker.tracking_uri if run_id else 'off'} run {run_id}", flush=True)
+    t.console = _Console(t.main, cfg.train.progress_bar, t.stop_step, t.state.step)
+
+
+def _train(t: Training) -> TrainResult:
+    """Open the run, fit, and end the MLflow run with the true status.  Collective."""
+    status = "FAILED"
+    try:
+        _open_run(t)
+        t.fit()
+        status = "FINISHED"
+    except _Stopped as e:
+        status = "KILLED"
+        t.result.signal = e.signum
+    except (KeyboardInterrupt, RunKilled):
+        status = "KILLED"
+        raise
+    finally:
+        t.console.close()
+        t.tracker.end(status)
+        t.result.status = status
+    r, st = t.result, t.state
+    r.step, r.epoch, r.samples_seen, r.nonfinite_skipped = st.step, st.epoch, st.samples_seen, st.nonfinite_total
+    r.checkpoints = [p for p in sorted((t.run_dir / "checkpoints").glob("step-*")) if (p / "COMPLETE").is_file()]
+    r.param_digest = param_digest(t.core)
+    t.acc.wait_for_everyone()  # leave together: a launcher stops the other ranks as soon as one exits
+    return r
 
 
 # ----------------------------------------------------------------------------- the job scripts' command line
@@ -646,11 +955,13 @@ def _log_window(cfg, acc, tracker, console, window, train_loader, state, lr, sto
 
 def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
     """Command line shared by ``jobs/train_*.py``: ``[--config YAML] [--shards DIR] [--run NAME]
-    [--resume auto|PATH] [--print-config] [overrides: --set k=v | --k v ...]``.
+    [--resume auto|PATH] [--fork] [--print-config] [overrides: --set k=v | --k v ...]``.
 
     ``shard_command(split, path) -> str`` is the exact shard-builder command printed
     when a split's shards are missing.  ``demo(cfg_overrides) -> int``, if given, runs
-    instead when ``--demo`` is passed.  Returns the process exit code.
+    instead when ``--demo`` is passed.  Returns the process exit code: 0 done, 2 a user
+    error (one line, nothing written), 128 + N stopped by signal N after saving a
+    checkpoint (143 for SIGTERM), 130 Ctrl-C, 1 a training failure.
     """
     import argparse
 
@@ -661,7 +972,11 @@ def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
     p.add_argument("--config", default=str(recipe), help=f"recipe YAML (default {recipe})")
     p.add_argument("--shards", help="shard-set root holding train/ and val/ (data.shards)")
     p.add_argument("--run", help="run name: the run folder is <runs_dir>/<job>/<run>")
-    p.add_argument("--resume", help="auto (latest complete checkpoint of --run) or a checkpoint folder")
+    p.add_argument("--resume", help="auto: continue the run folder of --run from its newest intact checkpoint, or "
+                                    "start it if it does not exist (one command for the first launch and every "
+                                    "requeue); or a checkpoint folder")
+    p.add_argument("--fork", action="store_true", help="the run folder is a copy of another: continue it in a new "
+                                                      "MLflow run (with --resume)")
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
     if demo is not None:
         p.add_argument("--demo", action="store_true", help="build small shards if missing, train a few minutes, evaluate")
@@ -673,9 +988,12 @@ def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
         over += ["--run", args.run]
     if args.resume:
         over += ["--checkpoint.resume", args.resume]
+    if args.fork:
+        over += ["--checkpoint.fork", "true"]
     over += rest
     if demo is not None and args.demo:
         return demo(args.config, over)
+    say = is_main_process_env()  # errors are raised on every rank; one of them says so
     try:
         cfg = load_config(args.config, over)
     except ConfigError as e:
@@ -687,12 +1005,38 @@ def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
     try:
         result = run(cfg)
     except ConfigError as e:
-        print(f"config error: {e}", file=sys.stderr)
+        if say:
+            print(f"config error: {e}", file=sys.stderr)
         return 2
     except MissingShardsError as e:
-        print(f"error: {e}\nbuild them with:\n  {shard_command(e.split, e.path)}", file=sys.stderr)
+        if say:
+            print(f"error: {e}\nbuild them with:\n  {shard_command(e.split, e.path)}", file=sys.stderr)
         return 2
-    if result.mlflow_run_id and result.tracking_uri and is_main_process_env():
+    except USER_ERRORS as e:
+        if say:
+            print(f"error: {e}", file=sys.stderr)
+        return 2
+    except NonFiniteError as e:
+        if say:
+            print(f"error: {e}", file=sys.stderr)
+        return 1
+    except RunKilled:
+        if say:
+            print("stopped by a second SIGTERM before a checkpoint could be saved (MLflow run KILLED); "
+                  "--resume auto continues from the last checkpoint", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    except KeyboardInterrupt:
+        if say:
+            print("interrupted (MLflow run KILLED); --resume auto continues from the last checkpoint", file=sys.stderr)
+        return 130
+    if result.status == "KILLED":
+        if say:
+            print(f"stopped by {signal.Signals(result.signal).name} at step {result.step}: checkpoint "
+                  f"{result.checkpoints[-1] if result.checkpoints else '?'} saved, MLflow run "
+                  f"{result.mlflow_run_id or '(off)'} marked KILLED; continue with --run {result.run_dir.name} "
+                  f"--resume auto", flush=True)
+        return 128 + int(result.signal)
+    if result.mlflow_run_id and result.tracking_uri and say:
         print(f"done: {result.step} steps, run folder {result.run_dir}, MLflow run {result.mlflow_run_id} "
               f"in {result.tracking_uri}")
         if result.tracking_uri.startswith("sqlite:///"):
