@@ -757,10 +757,10 @@ class Training:
         """Every rank saw a stop request after ``step``: log the open interval, save, raise ``_Stopped``."""
         self.stop.acting = True
         signum = self.stop.signum or signal.SIGTERM  # the rank that got it knows; the others stop with it
-        if self.main:
-            self.console.line(f"{signal.Signals(signum).name}: saving a checkpoint at step {step} and stopping")
         if self.window.steps:
             self._log(step, self.last_lr)
+        if self.main:
+            self.console.line(f"{signal.Signals(signum).name}: saving a checkpoint at step {step} and stopping")
         if self.last_saved != step:
             self._save(step)
         raise _Stopped(int(signum))
