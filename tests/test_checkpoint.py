@@ -127,3 +127,48 @@ def test_rng_capture_restore_round_trip():
     ck.restore_rng(state)
     b = (random.random(), np.random.rand(), torch.rand(2))
     assert a[0] == b[0] and a[1] == b[1] and torch.equal(a[2], b[2])
+
+
+def test_verify_names_the_damaged_file_and_latest_intact_falls_back(tmp_path, acc):
+    """A checkpoint whose COMPLETE marker is present but whose bytes changed: truncated, same size with
+    one byte flipped, or a file gone.  verify names the file; latest_intact returns the newest intact one."""
+    _prepared(acc)
+    root = tmp_path / "ckpt"
+    mgr = ck.CheckpointManager(root, acc, keep_last=5)
+    for s in (1, 2):
+        mgr.save(s, {"step": s}, "")
+    good, newest = root / "step-00000001", root / "step-00000002"
+    assert ck.verify(newest) is True and ck.latest_intact(root) == (newest, [])
+    weights = next(p for p in newest.iterdir() if p.name.startswith("model"))
+    data = weights.read_bytes()
+
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ck.CheckpointDamaged, match=f"{weights.name} has {len(data) // 2} bytes, the marker records {len(data)}"):
+        ck.verify(newest)
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0x01
+    weights.write_bytes(bytes(flipped))
+    with pytest.raises(ck.CheckpointDamaged, match=f"{weights.name} does not match the sha256"):
+        ck.verify(newest)
+    found, damaged = ck.latest_intact(root)
+    assert found == good and [d.path for d in damaged] == [newest] and damaged[0].file == weights.name
+    with pytest.raises(ck.CheckpointDamaged):  # an explicit --resume of it is refused, not replaced
+        ck.resolve_resume(str(newest), root)
+    weights.unlink()
+    with pytest.raises(ck.CheckpointDamaged, match=f"{weights.name} is missing"):
+        ck.verify(newest)
+
+    moved = ck.set_aside(newest, ck.DAMAGED_PREFIX)
+    assert moved == root / "damaged-step-00000002" and ck.list_complete(root) == [good]
+
+
+def test_a_marker_without_file_records_is_still_accepted(tmp_path, acc):
+    """Checkpoints written before the marker recorded files (COMPLETE holds the step alone) still load."""
+    _prepared(acc)
+    mgr = ck.CheckpointManager(tmp_path / "ckpt", acc)
+    p = mgr.save(1, {"step": 1}, "")
+    (p / "COMPLETE").write_text("1\n")
+    assert ck.verify(p) is False and ck.latest_intact(tmp_path / "ckpt") == (p, [])
+    (p / "COMPLETE").write_text("garbage")
+    with pytest.raises(ck.CheckpointDamaged, match="COMPLETE is not a checkpoint marker"):
+        ck.verify(p)

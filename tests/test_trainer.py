@@ -1,8 +1,10 @@
 """The training loop in one CPU process (pipeline/train/trainer.py) on tiny synthetic shards:
 the loss falls, MLflow holds params/metrics/images/config, resume is exact, non-finite
 steps are skipped and counted, run status is truthful."""
+import json
 import math
 import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -140,13 +142,55 @@ def test_default_tracking_uri(tmp_path, monkeypatch):
     assert resolve_tracking_uri("sqlite:///x.db", tmp_path) == ("sqlite:///x.db", False)
 
 
-def test_resume_continues_run_and_matches_uninterrupted(tmp_path, shards):
-    over = dict(train={"epochs": 2, "max_steps": 2, "log_every": 1}, data={"shuffle_buffer": 4})
+def _lr_spy():
+    """The lr every optimizer step really uses (Adam's param group when its step() is called)."""
+    from torch.optim.optimizer import register_optimizer_step_pre_hook
+
+    seen = []
+    handle = register_optimizer_step_pre_hook(lambda opt, args, kwargs: seen.append(opt.param_groups[0]["lr"]))
+    return seen, handle
+
+
+def _closed_form_lr(step, base, warmup, total, min_ratio):
+    """Linear warm-up to ``base`` over ``warmup`` steps (reaching it at the last one), then cosine decay
+    to ``base * min_ratio`` over the remaining steps of all epochs (the paper's recipe, per step)."""
+    if step < warmup:
+        return base * (step + 1) / warmup
+    return base * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * (step - warmup) / (total - warmup))))
+
+
+def test_the_schedule_is_what_the_optimizer_applies_at_every_step(tmp_path, shards):
+    """Issue 10.4: with warm-up and decay (3 samples: 3 steps per epoch, 2 epochs = 6 steps, 1 warm-up
+    epoch, min_lr_ratio 0.1), the lr in the optimizer at each of its steps is the closed form of that
+    step, also where train.max_steps stops before the schedule's end (the schedule spans all epochs)."""
+    seen, handle = _lr_spy()
+    try:
+        res = tr.run(_cfg(tmp_path, shards / "three", run="lr", optim={"lr": 1e-3}, tracking={"enabled": False},
+                          schedule={"warmup_epochs": 1, "min_lr_ratio": 0.1},
+                          train={"epochs": 2, "max_steps": 5, "log_every": 5}))
+    finally:
+        handle.remove()
+    assert res.step == 5 and res.nonfinite_skipped == 0
+    assert seen == pytest.approx([_closed_form_lr(s, 1e-3, 3, 6, 0.1) for s in range(5)], rel=1e-12)
+
+
+def test_resume_continues_run_and_matches_uninterrupted(tmp_path, shards, capsys):
+    sched = {"warmup_epochs": 1, "min_lr_ratio": 0.2}  # so that a resume that restarts the schedule shows
+    over = dict(train={"epochs": 2, "max_steps": 2, "log_every": 1}, data={"shuffle_buffer": 4}, schedule=sched)
     a = tr.run(_cfg(tmp_path, shards / "three", run="split", **over))
     assert a.step == 2 and a.steps_per_epoch == 3  # stopped mid-epoch
     assert [p.name for p in a.checkpoints] == ["step-00000002"]
-    over2 = dict(train={"epochs": 2, "max_steps": 4, "log_every": 1}, data={"shuffle_buffer": 4})
-    b = tr.run(_cfg(tmp_path, shards / "three", run="split", checkpoint={"resume": "auto"}, **over2))
+    capsys.readouterr()
+    over2 = dict(train={"epochs": 2, "max_steps": 4, "log_every": 1}, data={"shuffle_buffer": 4}, schedule=sched)
+    seen, handle = _lr_spy()
+    try:
+        b = tr.run(_cfg(tmp_path, shards / "three", run="split", checkpoint={"resume": "auto"}, **over2))
+    finally:
+        handle.remove()
+    out = capsys.readouterr().out
+    # the launch flag is not a config change (issue 13.10); the real change is named
+    assert "changed config keys ['train.max_steps']" in out, out
+    assert seen == pytest.approx([_closed_form_lr(s, 1e-3, 3, 6, 0.2) for s in (2, 3)], rel=1e-12)
     assert b.resumed_from == a.checkpoints[0]
     assert b.mlflow_run_id == a.mlflow_run_id
     assert b.step == 4 and b.samples_seen == 4 and b.epoch == 1
@@ -157,6 +201,7 @@ def test_resume_continues_run_and_matches_uninterrupted(tmp_path, shards):
     client = _client(b)
     run = client.get_run(b.mlflow_run_id)
     assert run.info.status == "FINISHED"
+    assert "checkpoint.resume" not in run.data.params  # how a launch started is not a property of the run
     assert [m.step for m in client.get_metric_history(b.mlflow_run_id, "train/loss")] == [1, 2, 3, 4]
     exp = client.get_experiment_by_name(f"test-{tmp_path.name}")
     assert len(client.search_runs([exp.experiment_id])) == 2  # "split" (one run, resumed) and "full"
@@ -281,3 +326,216 @@ def test_demo_command_end_to_end(tmp_path):
     assert "evaluation at step 32" in proc.stdout
     for split in ("train", "val"):
         assert (tmp_path / "shards" / split / "manifest.json").is_file()
+
+
+def test_a_damaged_checkpoint_falls_back_to_the_previous_one_with_a_warning(tmp_path, shards, capsys):
+    """13.4: the newest checkpoint (COMPLETE marker present) has a truncated weight file: --resume auto
+    names it, sets it aside and resumes from the one before, training the same steps again."""
+    from pipeline.train.tracking import metric_history
+
+    over = dict(train={"epochs": 2, "max_steps": 4, "log_every": 1}, checkpoint={"every_steps": 2, "keep_last": 2})
+    a = tr.run(_cfg(tmp_path, shards / "three", run="dmg", **over))
+    ckpts = tmp_path / "runs" / "synthetic" / "dmg" / "checkpoints"
+    assert [p.name for p in a.checkpoints] == ["step-00000002", "step-00000004"]
+    weights = ckpts / "step-00000004" / "model.safetensors"
+    size = weights.stat().st_size
+    with open(weights, "r+b") as f:
+        f.truncate(size // 2)
+    capsys.readouterr()
+    over["train"]["max_steps"] = 5
+    b = tr.run(_cfg(tmp_path, shards / "three", run="dmg", checkpoint={"resume": "auto", "every_steps": 2,
+                                                                       "keep_last": 2}, train=over["train"]))
+    out = capsys.readouterr().out
+    assert (f"warning: checkpoint {str(ckpts / 'step-00000004')!r} is damaged: model.safetensors has {size // 2} "
+            f"bytes, the marker records {size}; set aside as damaged-step-00000004, resuming from the previous "
+            f"complete checkpoint step-00000002") in out, out
+    assert b.resumed_from == ckpts / "step-00000002" and b.step == 5
+    assert b.losses[:2] == a.losses[2:4]  # steps 3 and 4 again, from the intact checkpoint (exact on CPU)
+    assert (ckpts / "damaged-step-00000004" / "model.safetensors").stat().st_size == size // 2  # kept as it was
+    # MLflow already had steps 3 and 4 (flushed by the damaged checkpoint): said, recorded, and read once
+    assert "already holds metrics up to step 4" in out and "steps 3..4 are logged again" in out
+    client = _client(b)
+    assert [s for s, _ in metric_history(client, b.mlflow_run_id, "train/loss")] == [1, 2, 3, 4, 5]
+    assert json.loads(client.get_run(b.mlflow_run_id).data.tags["resume.1"])["logged_up_to"] == 4
+
+
+def test_metric_history_keeps_the_latest_value_of_each_step(tmp_path, mlflow_uri):
+    """Replayed steps (a run that went back behind what it had logged) are read once, the later value;
+    later by timestamp, whatever order the store returns them in."""
+    from mlflow import MlflowClient
+    from mlflow.entities import Metric
+
+    from pipeline.train.tracking import metric_history
+
+    client = MlflowClient(tracking_uri=mlflow_uri)
+    exp = client.create_experiment(f"hist-{tmp_path.name}")
+    run_id = client.create_run(exp).info.run_id
+    client.log_batch(run_id, metrics=[Metric("m", 9.0, 5000, 3), Metric("m", 1.0, 1000, 1), Metric("m", 2.0, 2000, 2),
+                                      Metric("m", 3.0, 3000, 3), Metric("m", 20.0, 6000, 2)])
+    assert metric_history(client, run_id, "m") == [(1, 1.0), (2, 20.0), (3, 9.0)]
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory, shards, mlflow_uri):
+    """A finished one-step run (checkpoint at step 1) in its own runs folder."""
+    import os as _os
+
+    tmp = tmp_path_factory.mktemp("finished")
+    old = _os.environ.get("MLFLOW_TRACKING_URI")
+    _os.environ["MLFLOW_TRACKING_URI"] = mlflow_uri
+    try:
+        res = tr.run(_cfg(tmp, shards / "three", run="orig", train={"epochs": 1, "max_steps": 1, "log_every": 1},
+                          tracking={"experiment": "test-finished"}))
+    finally:
+        if old is None:
+            _os.environ.pop("MLFLOW_TRACKING_URI")
+        else:
+            _os.environ["MLFLOW_TRACKING_URI"] = old
+    return tmp, res
+
+
+def _tree(folder: Path) -> dict:
+    """Every file under ``folder`` with its size and mtime; the lock file records its current holder
+    and is not data."""
+    return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(folder.rglob("*")) if p.is_file() and p.name != "run.lock"}
+
+
+def _main(args, capsys):
+    rc = tr.job_main(args, recipe=REPO / "jobs/configs/synthetic.yaml", shard_command=lambda split, path: "build")
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+_SMALL = ["--data.num_workers", "0", "--data.val_num_workers", "0", "--set", "model.use_sam=false",
+          "--set", "loss.use_semantic=false", "--schedule.warmup_epochs", "0", "--train.epochs", "1",
+          "--train.progress_bar", "false", "--eval.every_steps", "0", "--eval.at_end", "false"]
+
+
+def test_user_errors_exit_2_before_anything_is_written(tmp_path, shards, finished_run, capsys):
+    """13.9: each early error is one line on stderr, exit code 2, no traceback, and nothing written:
+    no run folder (or the existing one unchanged), no MLflow run."""
+    from pipeline.sources.synthetic import SyntheticWorld
+    from pipeline.writer import write_shards
+
+    # images of 48x96: not a multiple of 32 in height
+    class One(SyntheticWorld):
+        def specs(self):
+            return super().specs()[:1]
+
+    odd = tmp_path / "odd"
+    write_shards(One(scenes=1, frames_per_scene=2, height=48, width=96, seed=0, split="train"), odd / "train",
+                 samples_per_shard=1, progress=False)
+    runs = tmp_path / "runs"
+    rc, out, err = _main(["--shards", str(odd), "--run", "x", "--runs_dir", str(runs), *_SMALL], capsys)
+    assert rc == 2 and "48x96" in err and "multiples of 32" in err and str(odd / "train") in err, err
+    assert not runs.exists()
+
+    # --resume auto without a run name; a checkpoint path that does not exist; a shard folder without shards
+    rc, out, err = _main(["--shards", str(shards / "three"), "--resume", "auto", "--runs_dir", str(runs), *_SMALL],
+                         capsys)
+    assert rc == 2 and "--run NAME" in err, err
+    rc, out, err = _main(["--shards", str(shards / "three"), "--resume", str(runs / "r" / "checkpoints" / "step-00000001"),
+                          "--runs_dir", str(runs), *_SMALL], capsys)
+    assert rc == 2 and "no such checkpoint folder" in err, err
+    assert not runs.exists()
+
+    # a new run on an existing run folder
+    tmp, res = finished_run
+    before = _tree(res.run_dir)
+    client = _client(res)
+    n_runs = len(client.search_runs([client.get_experiment_by_name("test-finished").experiment_id]))
+    rc, out, err = _main(["--shards", str(shards / "three"), "--run", "orig", "--runs_dir", str(tmp / "runs"),
+                          "--tracking.experiment", "test-finished", *_SMALL], capsys)
+    assert rc == 2 and "already exists: pass --resume auto" in err, err
+    assert _tree(res.run_dir) == before
+    # a run record naming an MLflow run the store does not hold
+    bad = tmp_path / "runs" / "synthetic" / "bad"
+    shutil.copytree(res.run_dir, bad)
+    record = json.loads((bad / "run.json").read_text())
+    (bad / "run.json").write_text(json.dumps({**record, "run_dir": str(bad), "mlflow_run_id": "0" * 32}))
+    before_bad = _tree(bad)
+    rc, out, err = _main(["--shards", str(shards / "three"), "--run", "bad", "--resume", "auto", "--runs_dir",
+                          str(tmp_path / "runs"), "--tracking.experiment", "test-finished", *_SMALL], capsys)
+    assert rc == 2 and f"MLflow run {'0' * 32}" in err and "is not in the tracking store" in err, err
+    assert _tree(bad) == before_bad
+    assert len(client.search_runs([client.get_experiment_by_name("test-finished").experiment_id])) == n_runs
+
+
+def test_a_copied_run_folder_is_refused_or_forked_into_a_new_mlflow_run(tmp_path, shards, finished_run, capsys):
+    """13.3: a copy of a run folder would log into the original's MLflow run and overwrite its artifacts:
+    refused (exit 2, nothing written), or, with --fork, continued in a new MLflow run that says where
+    it came from, the original left as it was."""
+    tmp, res = finished_run
+    client = _client(res)
+    copy = tmp_path / "runs" / "synthetic" / "copy"
+    shutil.copytree(res.run_dir, copy)
+    before = _tree(copy)
+    original_run = client.get_run(res.mlflow_run_id)
+    args = ["--shards", str(shards / "three"), "--run", "copy", "--resume", "auto", "--runs_dir", str(tmp_path / "runs"),
+            "--tracking.experiment", "test-finished", "--train.max_steps", "2", "--train.log_every", "1", *_SMALL]
+    rc, out, err = _main(args, capsys)
+    assert rc == 2 and f"{str(copy)!r} is a copy of {str(res.run_dir)!r}" in err and "--fork" in err, err
+    assert _tree(copy) == before
+
+    rc, out, err = _main(args + ["--fork"], capsys)
+    assert rc == 0, err
+    assert f"is a copy of {res.run_dir}: --fork: continuing from step-00000001 in a new MLflow run" in out, out
+    record = json.loads((copy / "run.json").read_text())
+    assert record["run_dir"] == str(copy) and record["mlflow_run_id"] != res.mlflow_run_id
+    assert record["forked_from"] == {"run_dir": str(res.run_dir), "mlflow_run_id": res.mlflow_run_id, "step": 1}
+    fork = client.get_run(record["mlflow_run_id"])
+    assert fork.info.status == "FINISHED" and fork.data.tags["forked_from_run_id"] == res.mlflow_run_id
+    assert [m.step for m in client.get_metric_history(fork.info.run_id, "train/loss")] == [2]
+    # the original: same status, history, artifacts and run record as before
+    after = client.get_run(res.mlflow_run_id)
+    assert (after.info.status, after.info.end_time, after.data.metrics) == \
+        (original_run.info.status, original_run.info.end_time, original_run.data.metrics)
+    assert [m.step for m in client.get_metric_history(res.mlflow_run_id, "train/loss")] == [1]
+    assert json.loads((res.run_dir / "run.json").read_text())["mlflow_run_id"] == res.mlflow_run_id
+
+
+def test_channels_last_runs_and_changes_only_the_memory_format(tmp_path, shards, monkeypatch):
+    """train.channels_last on CPU: every convolution weight is channels-last during training (as are the
+    activations they produce), and the losses are those of the default layout."""
+    built = []
+
+    class Spy(tr.SemiSMD):
+        def __init__(self, cfg):
+            super().__init__(cfg)
+            built.append(self)
+
+    monkeypatch.setattr(tr, "SemiSMD", Spy)
+    over = dict(train={"epochs": 1, "max_steps": 2, "log_every": 2}, tracking={"enabled": False})
+    plain = tr.run(_cfg(tmp_path, shards / "three", run="plain", **over))
+    outputs = []
+    over["train"]["channels_last"] = True
+    fast = tr.run(_cfg(tmp_path, shards / "three", run="cl", **over))
+    convs = [m for m in built[-1].modules() if isinstance(m, torch.nn.Conv2d)]
+    assert convs and all(m.weight.is_contiguous(memory_format=torch.channels_last) for m in convs)
+    assert not all(m.weight.is_contiguous() for m in convs)  # (a 1x1 kernel is both; the 3x3 ones are not)
+    h = convs[1].register_forward_hook(lambda mod, inp, out: outputs.append(out))
+    with torch.no_grad():
+        built[-1].encoder(torch.rand(1, 3, H, W).contiguous())
+    h.remove()
+    assert outputs and outputs[0].is_contiguous(memory_format=torch.channels_last)
+    assert fast.losses == pytest.approx(plain.losses, rel=1e-4)
+
+
+@pytest.mark.slow
+def test_compile_trains_saves_and_resumes(tmp_path, shards):
+    """train.compile with torch.compile's default backend (inductor; several minutes on a small CPU):
+    the compiled run trains like the eager one, its checkpoint has the plain module's keys (no
+    ``_orig_mod.`` prefix), and a compiled run resumes from it."""
+    from safetensors.torch import load_file
+
+    over = dict(train={"epochs": 1, "max_steps": 2, "log_every": 1}, tracking={"enabled": False})
+    eager = tr.run(_cfg(tmp_path, shards / "three", run="eager", **over))
+    over["train"].update(compile=True, channels_last=True)
+    comp = tr.run(_cfg(tmp_path, shards / "three", run="comp", **over))
+    assert comp.losses == pytest.approx(eager.losses, rel=1e-3)
+    keys = set(load_file(str(comp.checkpoints[-1] / "model.safetensors")))
+    assert keys == set(load_file(str(eager.checkpoints[-1] / "model.safetensors")))
+    over["train"]["max_steps"] = 3
+    resumed = tr.run(_cfg(tmp_path, shards / "three", run="comp", checkpoint={"resume": "auto"}, **over))
+    assert resumed.step == 3 and math.isfinite(resumed.losses[0])
