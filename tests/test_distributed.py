@@ -44,7 +44,8 @@ _SCRIPT = textwrap.dedent(r'''
 
         def parked(self, outputs, batch, sam_encoder=None):
             if calls[0] == 0:
-                marker.write_text(str(os.getpid()))
+                (out / "parked.tmp").write_text(str(os.getpid()))
+                os.replace(out / "parked.tmp", marker)  # whole, never empty, when the test sees it
                 while not (out / "release").exists():
                     time.sleep(0.02)
             calls[0] += 1

@@ -37,7 +37,8 @@ _WRAPPER = textwrap.dedent(r'''
 
         def parked(self, outputs, batch, sam_encoder=None):
             if calls[0] == park_at:
-                marker.write_text(str(os.getpid()))
+                Path(str(marker) + ".tmp").write_text(str(os.getpid()))
+                os.replace(str(marker) + ".tmp", marker)  # whole, never empty, when the test sees it
                 while not release.exists():
                     time.sleep(0.02)
             calls[0] += 1
