@@ -36,6 +36,8 @@ _SCRIPT = textwrap.dedent(r'''
     out = Path(sys.argv[1])
     keys = {}
     rank = int(os.environ.get("RANK", "0"))
+    (out / f"pid{rank}.tmp").write_text(str(os.getpid()))  # for the test's clean-up
+    os.replace(out / f"pid{rank}.tmp", out / f"pid{rank}")
     if os.environ.get("PARK_RANK") == str(rank):
         # park this rank inside its first loss until the test has sent it a signal
         marker = out / "parked"
@@ -111,7 +113,23 @@ def _launch(tmp_path, script, out, overrides, env, park_rank=None):
            str(REPO / "jobs/configs/accelerate/cpu_2proc.yaml"), "--main_process_port", str(_free_port()),
            str(script), str(out), str(REPO / "jobs/configs/synthetic.yaml"), *overrides]
     log = open(out / "launcher.log", "w")
-    return subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
+    return subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+
+
+def _kill_all(proc, out, script):
+    """What is left of a launch: the launcher and each rank with its DataLoader workers (torch starts
+    every rank in its own session).  Only processes still running this test's script are touched."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGKILL)
+    for f in [out / f"pid{r}" for r in range(2) if (out / f"pid{r}").is_file()]:
+        pid = int(f.read_text())
+        try:
+            if str(script) in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace"):
+                os.killpg(pid, signal.SIGKILL)
+        except (FileNotFoundError, ProcessLookupError, PermissionError):
+            pass
+    proc.wait(timeout=60)
 
 
 def _ranks(proc, out):
@@ -143,19 +161,20 @@ def test_two_process_ddp_run_stopped_by_sigterm_on_one_rank_then_resumed(tmp_pat
     out1 = tmp_path / "out1"
     out1.mkdir()
     proc = _launch(tmp_path, script, out1, overrides, env, park_rank=1)
-    t0 = time.monotonic()
-    while not (out1 / "parked").exists():
-        if proc.poll() is not None or time.monotonic() - t0 > 240:
-            proc.kill()
-            pytest.fail(f"rank 1 did not park (rc {proc.poll()}):\n{(out1 / 'launcher.log').read_text()[-8000:]}")
-        time.sleep(0.05)
-    os.kill(int((out1 / "parked").read_text()), signal.SIGTERM)
-    (out1 / "release").write_text("")
     try:
-        proc.wait(timeout=240)  # a rank left waiting in a collective would hang here
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail(f"launch 1 hung after the SIGTERM:\n{(out1 / 'launcher.log').read_text()[-8000:]}")
+        t0 = time.monotonic()
+        while not (out1 / "parked").exists():
+            if proc.poll() is not None or time.monotonic() - t0 > 240:
+                pytest.fail(f"rank 1 did not park (rc {proc.poll()}):\n{(out1 / 'launcher.log').read_text()[-8000:]}")
+            time.sleep(0.05)
+        os.kill(int((out1 / "parked").read_text()), signal.SIGTERM)
+        (out1 / "release").write_text("")
+        try:
+            proc.wait(timeout=240)  # a rank left waiting in a collective would hang here
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"launch 1 hung after the SIGTERM:\n{(out1 / 'launcher.log').read_text()[-8000:]}")
+    finally:
+        _kill_all(proc, out1, script)
     a0, a1 = _ranks(proc, out1)
     assert (a0["world"], a1["world"]) == (2, 2)  # really two processes in one group
     assert a0["status"] == a1["status"] == "KILLED" and a0["step"] == a1["step"] == 1  # the same step on both
@@ -171,7 +190,9 @@ def test_two_process_ddp_run_stopped_by_sigterm_on_one_rank_then_resumed(tmp_pat
     try:
         proc.wait(timeout=300)
     except subprocess.TimeoutExpired:
-        proc.kill()
+        pass
+    finally:
+        _kill_all(proc, out2, script)
     r0, r1 = _ranks(proc, out2)
     assert r0["resumed_from"] == str(ckpts / "step-00000001")
 

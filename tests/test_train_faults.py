@@ -60,6 +60,19 @@ def world(tmp_path_factory, synthetic_shards):
     return {"root": root, "uri": f"sqlite:///{root / 'mlflow.db'}"}
 
 
+_STARTED: list = []
+
+
+@pytest.fixture(autouse=True)
+def _no_job_outlives_its_test():
+    yield
+    while _STARTED:
+        proc = _STARTED.pop()
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=60)
+
+
 class Job:
     """One launch of jobs/train_synthetic.py in its own session (so a signal can go to its process group)."""
 
@@ -81,6 +94,7 @@ class Job:
             self.proc = subprocess.Popen([sys.executable, str(world["root"] / "wrapper.py"),
                                           str(REPO / "jobs" / "train_synthetic.py"), *args],
                                          cwd=tmp_path, env=env, stdout=out, stderr=err, start_new_session=True)
+        _STARTED.append(self.proc)
 
     def output(self) -> str:
         return f"--- stdout\n{self.out.read_text()[-3000:]}\n--- stderr\n{self.err.read_text()[-5000:]}"
