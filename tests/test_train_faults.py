@@ -192,8 +192,6 @@ def test_a_second_launch_of_a_running_run_is_refused_with_the_holders_pid(world,
 def test_kill9_after_a_checkpoint_then_resume_logs_every_step_once(world, tmp_path):
     """13.2: steps trained after the last checkpoint by a killed run are not in MLflow twice after the
     resume: the history read back with MlflowClient holds each step once; the resume is recorded."""
-    from pipeline.train.tracking import metric_history
-
     run_dir = tmp_path / "runs" / "synthetic" / "r"
     common = ("--train.max_steps", "4", "--checkpoint.every_steps", "2")
     a = Job(world, tmp_path, "r", *common, park_at=3, name="a")
@@ -207,6 +205,8 @@ def test_kill9_after_a_checkpoint_then_resume_logs_every_step_once(world, tmp_pa
     client = _client(world)
     for key in ("train/loss", "train/lr", "train/samples_seen"):
         assert [m.step for m in client.get_metric_history(run.info.run_id, key)] == [1, 2, 3, 4], key
+    from pipeline.train.tracking import metric_history
+
     assert [s for s, _ in metric_history(client, run.info.run_id, "train/samples_seen")] == [1, 2, 3, 4]
     assert [v for _, v in metric_history(client, run.info.run_id, "train/samples_seen")] == [1, 2, 3, 4]
     assert run.data.tags["resumes"] == "1"

@@ -331,8 +331,6 @@ def test_demo_command_end_to_end(tmp_path):
 def test_a_damaged_checkpoint_falls_back_to_the_previous_one_with_a_warning(tmp_path, shards, capsys):
     """13.4: the newest checkpoint (COMPLETE marker present) has a truncated weight file: --resume auto
     names it, sets it aside and resumes from the one before, training the same steps again."""
-    from pipeline.train.tracking import metric_history
-
     over = dict(train={"epochs": 2, "max_steps": 4, "log_every": 1}, checkpoint={"every_steps": 2, "keep_last": 2})
     a = tr.run(_cfg(tmp_path, shards / "three", run="dmg", **over))
     ckpts = tmp_path / "runs" / "synthetic" / "dmg" / "checkpoints"
@@ -354,6 +352,8 @@ def test_a_damaged_checkpoint_falls_back_to_the_previous_one_with_a_warning(tmp_
     assert (ckpts / "damaged-step-00000004" / "model.safetensors").stat().st_size == size // 2  # kept as it was
     # MLflow already had steps 3 and 4 (flushed by the damaged checkpoint): said, recorded, and read once
     assert "already holds metrics up to step 4" in out and "steps 3..4 are logged again" in out
+    from pipeline.train.tracking import metric_history
+
     client = _client(b)
     assert [s for s, _ in metric_history(client, b.mlflow_run_id, "train/loss")] == [1, 2, 3, 4, 5]
     assert json.loads(client.get_run(b.mlflow_run_id).data.tags["resume.1"])["logged_up_to"] == 4

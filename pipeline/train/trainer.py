@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import itertools
 import json
 import math
@@ -62,7 +63,7 @@ from pipeline.train.checkpoint import CheckpointManager
 from pipeline.train.config import ConfigError, TrainConfig, check_weight_files, flatten, to_yaml
 from pipeline.train.errors import DataError, UserError
 from pipeline.train.evaluate import evaluate, to_device
-from pipeline.train.run_folder import RunLock, RunPlan, plan_run, write_record
+from pipeline.train.run_folder import RunPlan, plan_run, write_record
 from pipeline.train.schedule import build_schedule, set_lr
 from pipeline.train.tracking import Tracker, local_artifact_root, resolve_tracking_uri
 from pipeline.writer import ManifestError, read_manifest
@@ -410,7 +411,6 @@ def _step_seed(seed: int, step: int, rank: int) -> int:
     return (seed * 1_000_003 + step * 4099 + rank) % (2**63 - 1)
 
 
-
 def _to_channels_last(model: torch.nn.Module) -> None:
     """Convolution weights in channels-last memory format (the convolutions' outputs follow them).
     ``Module.to(memory_format=...)`` cannot be used: it also converts the STST's 5-D position codes."""
@@ -455,16 +455,13 @@ class TrainState:
     mlflow_run_id: str | None = None
     tracking_uri: str | None = None
 
-    KEYS = ("step", "epoch", "samples_seen", "nonfinite_total", "consecutive_nonfinite", "mlflow_run_id",
-            "tracking_uri")
-
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in self.KEYS}
+        return dataclasses.asdict(self)
 
     def update(self, saved: dict) -> None:
-        for k in self.KEYS:
-            if k in saved:
-                setattr(self, k, saved[k])
+        for f in dataclasses.fields(self):
+            if f.name in saved:
+                setattr(self, f.name, saved[f.name])
 
 
 @dataclass
@@ -639,12 +636,16 @@ class Training:
             probe = self.acc.reduce(probe, reduction="sum")
         bad_loss, loss, stops, bad_norm, norm_v = torch.cat([probe, norm_t.reshape(1)]).tolist()  # the host sync
         skipped = ds_bad or bad_loss > 0 or (bad_norm > 0 and not self.is_deepspeed)
-        if not skipped and not self.is_deepspeed:
-            self.optimizer.step()
-            if self.acc.scaler is not None:  # fp16: the GradScaler skipped an overflowing update itself
-                skipped = self.acc.optimizer_step_was_skipped
-        elif self.is_deepspeed:
+        if self.is_deepspeed:
             self.optimizer.step()  # a no-op: DeepSpeed stepped inside backward
+        elif self.acc.scaler is not None:  # fp16 (GPU): clipping has unscaled the gradients
+            if skipped:
+                self.acc.scaler.update()  # no update, but the GradScaler must end its step (and lowers the scale)
+            else:
+                self.optimizer.step()  # the GradScaler skips an overflowing update itself
+                skipped = self.acc.optimizer_step_was_skipped
+        elif not skipped:
+            self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
         if not skipped and math.isfinite(norm_v):
             self.window.grad_norm_max = max(self.window.grad_norm_max, norm_v)
