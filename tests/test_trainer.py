@@ -459,6 +459,11 @@ def test_user_errors_exit_2_before_anything_is_written(tmp_path, shards, finishe
                           str(tmp_path / "runs"), "--tracking.experiment", "test-finished", *_SMALL], capsys)
     assert rc == 2 and f"MLflow run {'0' * 32}" in err and "is not in the tracking store" in err, err
     assert _tree(bad) == before_bad
+    # --fork of a folder that is not a copy
+    rc, out, err = _main(["--shards", str(shards / "three"), "--run", "orig", "--resume", "auto", "--fork",
+                          "--runs_dir", str(tmp / "runs"), "--tracking.experiment", "test-finished", *_SMALL], capsys)
+    assert rc == 2 and "is not a copy of another run folder" in err, err
+    assert _tree(res.run_dir) == before
     assert len(client.search_runs([client.get_experiment_by_name("test-finished").experiment_id])) == n_runs
 
 
@@ -493,6 +498,14 @@ def test_a_copied_run_folder_is_refused_or_forked_into_a_new_mlflow_run(tmp_path
         (original_run.info.status, original_run.info.end_time, original_run.data.metrics)
     assert [m.step for m in client.get_metric_history(res.mlflow_run_id, "train/loss")] == [1]
     assert json.loads((res.run_dir / "run.json").read_text())["mlflow_run_id"] == res.mlflow_run_id
+    # the fork moved elsewhere (its recorded path gone): the same run, continued, said so
+    moved = tmp_path / "runs" / "synthetic" / "moved"
+    shutil.move(copy, moved)
+    rc, out, err = _main([a if a != "copy" else "moved" for a in args], capsys)
+    assert rc == 0, err
+    assert f"run folder moved here from {copy}" in out, out
+    assert json.loads((moved / "run.json").read_text())["mlflow_run_id"] == fork.info.run_id
+    assert json.loads((moved / "run.json").read_text())["run_dir"] == str(moved)
 
 
 def test_channels_last_runs_and_changes_only_the_memory_format(tmp_path, shards, monkeypatch):
@@ -539,3 +552,57 @@ def test_compile_trains_saves_and_resumes(tmp_path, shards):
     over["train"]["max_steps"] = 3
     resumed = tr.run(_cfg(tmp_path, shards / "three", run="comp", checkpoint={"resume": "auto"}, **over))
     assert resumed.step == 3 and math.isfinite(resumed.losses[0])
+
+
+def test_held_metrics_reach_mlflow_when_the_run_ends(tmp_path, mlflow_uri):
+    """The tracker holds metrics until their steps are durable; ending the run sends what it holds (here
+    2400 metrics: more than one MLflow request takes), each step once."""
+    from accelerate import Accelerator
+
+    from pipeline.train.tracking import Tracker
+
+    tracker = Tracker(Accelerator(cpu=True), True, mlflow_uri, f"held-{tmp_path.name}")
+    run_id = tracker.start("held")
+    for step in range(1, 61):
+        tracker.log_metrics({f"k{i}": step + i for i in range(40)}, step)
+    assert _client_for(mlflow_uri).get_metric_history(run_id, "k0") == []  # held, not yet durable
+    tracker.end("FAILED")  # a failed run's last metrics are what one inspects
+    history = _client_for(mlflow_uri).get_metric_history(run_id, "k39")
+    assert sorted((m.step, m.value) for m in history) == [(s, s + 39.0) for s in range(1, 61)]
+    assert _client_for(mlflow_uri).get_run(run_id).info.status == "FAILED"
+
+
+def _client_for(uri):
+    from mlflow import MlflowClient
+
+    return MlflowClient(tracking_uri=uri)
+
+
+def test_the_train_step_reads_the_device_once_per_step(tmp_path, shards, monkeypatch):
+    """On a GPU every host read of a tensor value (item, tolist, bool(), float()) waits for the device.
+    The train step makes one per optimizer step (the decision every rank takes together), none per
+    micro-batch: counted here, with gradient accumulation of 2, at the trainer's own lines."""
+    import sys
+
+    from torch.overrides import TorchFunctionMode
+
+    reads = []
+
+    class HostReads(TorchFunctionMode):
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            if getattr(func, "__name__", "") in ("item", "tolist", "__bool__", "__float__", "__int__"):
+                caller = sys._getframe(1).f_code
+                if caller.co_filename == tr.__file__ and caller.co_name in ("train_step", "add"):
+                    reads.append(caller.co_name)
+            return func(*args, **(kwargs or {}))
+
+    real = tr.Training.train_step
+
+    def counted(self, batches):
+        with HostReads():
+            return real(self, batches)
+
+    monkeypatch.setattr(tr.Training, "train_step", counted)
+    res = tr.run(_cfg(tmp_path, shards / "three", run="sync", tracking={"enabled": False},
+                      train={"epochs": 1, "max_steps": 1, "grad_accum_steps": 2, "log_every": 1}))
+    assert res.step == 1 and reads == ["train_step"]

@@ -141,7 +141,7 @@ def plan_run(*, runs_dir: str, job: str, run: str, resume: str, fork: bool, worl
         raise RunFolderError(f"run folder {str(run_dir)!r} already exists: pass --resume auto to continue it, "
                              f"or choose another --run name")
     if resume == "auto" and not exists:
-        notes.append(f"run folder {run_dir} does not exist: starting a new run")
+        notes.append(f"run folder {run_dir} {'is empty' if run_dir.is_dir() else 'does not exist'}: starting a new run")
     run_dir.mkdir(parents=True, exist_ok=True)
     lock = lock or RunLock(run_dir)
     lock.acquire()

@@ -35,7 +35,6 @@ from pipeline.fileio import write_atomic
 from pipeline.train.errors import TrackingError
 
 MLFLOW_STATUSES = ("FINISHED", "FAILED", "KILLED")
-MAX_METRICS_PER_BATCH = 1000  # MLflow's limit for one log_batch request
 
 
 def default_tracking_uri(job_dir: str | os.PathLike) -> str:
@@ -173,8 +172,8 @@ class Tracker:
         existing = self.client.get_run(self.run_id).data.params
         changed = [k for k, v in params.items() if k in existing and existing[k] != str(v)[:6000]]
         new = [Param(k, str(v)[:6000]) for k, v in params.items() if k not in existing]
-        for i in range(0, len(new), 100):  # MLflow takes at most 100 params per request
-            self.client.log_batch(self.run_id, params=new[i:i + 100])
+        if new:
+            self.client.log_batch(self.run_id, params=new)
         return changed
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
@@ -192,8 +191,8 @@ class Tracker:
             self._pending.clear()
             return
         pending, self._pending = self._pending, []
-        for i in range(0, len(pending), MAX_METRICS_PER_BATCH):
-            self.client.log_batch(self.run_id, metrics=pending[i:i + MAX_METRICS_PER_BATCH])
+        if pending:
+            self.client.log_batch(self.run_id, metrics=pending)  # the client splits it into requests MLflow takes
 
     def set_tags(self, tags: dict[str, Any]) -> None:
         if not self._active or not tags:
