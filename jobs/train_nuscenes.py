@@ -3,7 +3,10 @@
     python jobs/train_nuscenes.py --shards shards/nuscenes                       # one process
     accelerate launch --config_file jobs/configs/accelerate/8xh100_ddp.yaml jobs/train_nuscenes.py --shards shards/nuscenes
     accelerate launch --config_file jobs/configs/accelerate/8xh100_zero2.yaml jobs/train_nuscenes.py --shards shards/nuscenes
-    ... --run NAME --resume auto          # continue a run (same MLflow run, same step count)
+    ... --run NAME --resume auto          # first launch and every requeue: starts the run folder, or continues
+                                          # it (same MLflow run, same step) from its newest intact checkpoint
+    ... --run COPY --resume auto --fork   # continue a copied run folder in a new MLflow run
+    exit codes: 0 done, 2 a user error (nothing written), 143 SIGTERM (checkpoint saved), 130 Ctrl-C, 1 failure
     ... --set optim.lr=2e-4 --train.epochs 50   # any config key
 """
 import sys

@@ -163,7 +163,9 @@ def _plan_locked(run_dir: Path, existed: bool, explicit: Path | None, resume: st
     if record is not None and record["run_dir"] != str(run_dir):
         original = Path(record["run_dir"])
         other = read_record(original) if original.is_dir() else None
-        is_copy = other is not None and other.get("mlflow_run_id") == record.get("mlflow_run_id")
+        # a copy shares the original's MLflow run; without one (tracking was off) it harms nobody
+        is_copy = other is not None and record.get("mlflow_run_id") is not None \
+            and other.get("mlflow_run_id") == record.get("mlflow_run_id")
         if is_copy and not fork:
             raise RunFolderError(
                 f"run folder {str(run_dir)!r} is a copy of {str(original)!r} (its {RECORD} records that path): "
@@ -172,9 +174,11 @@ def _plan_locked(run_dir: Path, existed: bool, explicit: Path | None, resume: st
                 f"the original in its own folder")
         if is_copy:
             forked_from = dict(record)
-        else:
+        elif other is None:
             notes.append(f"run folder moved here from {original} (no run folder with that record there any more): "
                          f"continuing as the same run")
+        else:
+            notes.append(f"run folder copied from {original}, which logs to no MLflow run: continuing it here")
     if fork and forked_from is None:
         raise RunFolderError(f"--fork: run folder {str(run_dir)!r} is not a copy of another run folder "
                              f"(its {RECORD} {'records this folder' if record else 'is missing'}); nothing to fork")
