@@ -212,7 +212,7 @@ class SemiSMD(nn.Module):
         if lo < -1e-3 or hi > 1 + 1e-3:
             raise ValueError(f"SemiSMD: images must be RGB in [0,1], got values in [{lo.item():.3g}, {hi.item():.3g}]")
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> dict:
+    def forward(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, with_pose: bool = True) -> dict:
         """images [B,G,N,3,H,W] in [0,1], K [B,G,N,3,3], E [B,N,4,4] (T_ego_cam) -> dict:
 
         * ``disp``: list of [B,G,N,1,H/2^s,W/2^s] sigmoid disparity (float32): one full-size map
@@ -220,6 +220,9 @@ class SemiSMD(nn.Module):
         * ``depth``: same shapes, metric depth in [min_depth, max_depth] metres (float32);
         * ``axisangle``, ``translation``: [B,3] ego motion T_src_tgt (target ego -> source ego);
         * ``T_src_tgt``: [B,4,4]; ``T_cam``: [B,N,4,4] = inv(E) @ T_src_tgt @ E (float32).
+
+        ``with_pose=False`` (inference of depth only) skips the pose network: the dict then has
+        only ``disp`` and ``depth``, which do not depend on it.
         """
         self._check_inputs(images, K, E)
         cfg = self.cfg
@@ -243,6 +246,8 @@ class SemiSMD(nn.Module):
             depth = disp_to_depth(d, cfg.min_depth, cfg.max_depth, focal_scale)
             disp_out.append(d.reshape(B, G, N, *d.shape[1:]))
             depth_out.append(depth.reshape(B, G, N, *depth.shape[1:]))
+        if not with_pose:
+            return {"disp": disp_out, "depth": depth_out}
         axisangle, translation = self.pose(feats, dec_feats if cfg.use_depth_in_pose else None, E, (H, W))
         with torch.autocast(device_type=images.device.type, enabled=False):
             axisangle, translation = axisangle.float(), translation.float()
