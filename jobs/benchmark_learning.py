@@ -197,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
         tokens = ["--data.shards", str(shards), "--runs_dir", args.runs_dir, "--run", f"{stamp}-{name}",
                   # a time budget, not an epoch count: the schedule spans the run the budget allows
                   "--set", f"train.max_minutes={args.minutes}", "--set", f"eval.every_minutes={eval_minutes}",
-                  "--set", "eval.every_steps=0", "--set", "checkpoint.every_steps=0", "--set", "eval.num_vis=1",
+                  "--set", "eval.every_steps=0", "--set", "eval.at_start=true", "--set", "checkpoint.every_steps=0",
+                  "--set", "eval.num_vis=1",
                   "--set", "train.progress_bar=false", *over, *extra]
         try:
             cfg = load_config(RECIPE, tokens)

@@ -99,6 +99,9 @@ class LoopConfig:
 
     epochs: int = 100
     max_steps: int = 0  # stop after this many optimizer steps (0 = run all epochs); the schedule still spans all epochs
+    # stop once this many minutes of training have been spent (0 = no budget): the clock of the train
+    # steps, evaluations and checkpoints excluded, kept in the checkpoint; the schedule still spans all epochs
+    max_minutes: float = 0.0
     grad_accum_steps: int = 1
     mixed_precision: str = "auto"  # auto (bf16 on GPU, fp32 on CPU) | no | bf16 | fp16
     cpu: str = "auto"  # auto (CPU when no GPU or ACCELERATE_USE_CPU is set) | true | false
@@ -119,6 +122,8 @@ class EvalConfig:
     (``pipeline/train/evaluate.py`` is the one code path of both)."""
 
     every_steps: int = 1000  # 0 = only at the end
+    every_minutes: float = 0.0  # also evaluate each time this many more minutes of training are spent (0 = off)
+    at_start: bool = False  # also evaluate the untrained model before the first step (a fresh run only)
     at_end: bool = True
     max_batches: int = 0  # 0 = the whole validation split (exact); >0 evaluates a part (needs allow_partial)
     num_vis: int = 2  # validation samples rendered as six-camera mosaics each evaluation
@@ -213,6 +218,8 @@ def _validate_trainer_sections(cfg: TrainConfig) -> None:
     _check(cfg.train.log_every >= 1, "train.log_every", "must be >= 1")
     _check(cfg.train.max_consecutive_nonfinite >= 1, "train.max_consecutive_nonfinite", "must be >= 1")
     _check(cfg.eval.every_steps >= 0, "eval.every_steps", "must be >= 0")
+    _check(cfg.eval.every_minutes >= 0, "eval.every_minutes", "must be >= 0 (0 = off)")
+    _check(cfg.train.max_minutes >= 0, "train.max_minutes", "must be >= 0 (0 = no budget)")
     _check(cfg.eval.max_batches >= 0, "eval.max_batches", "must be >= 0")
     _check(cfg.eval.num_vis >= 0, "eval.num_vis", "must be >= 0")
     _check(cfg.eval.vis_error_max > 0, "eval.vis_error_max", "must be > 0")

@@ -456,6 +456,7 @@ class TrainState:
     consecutive_nonfinite: int = 0
     mlflow_run_id: str | None = None
     tracking_uri: str | None = None
+    train_seconds: float = 0.0  # time spent in train steps (train.max_minutes, eval.every_minutes)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -469,12 +470,16 @@ class TrainState:
 @dataclass
 class StepOutcome:
     """What one train step did, as every rank agreed: ``loss`` (mean over micro-batches and ranks, NaN when
-    skipped), ``skipped`` (a non-finite loss or gradient: no update), ``stop`` (some rank got SIGTERM)."""
+    skipped), ``skipped`` (a non-finite loss or gradient: no update), ``stop`` (some rank got SIGTERM),
+    ``budget_spent`` (some rank's clock passed train.max_minutes), ``eval_due`` (some rank's clock passed
+    the next eval.every_minutes mark)."""
 
     loss: float
     skipped: bool
     stop: bool
     lr: float
+    budget_spent: bool = False
+    eval_due: bool = False
 
 
 class _Window:
@@ -536,12 +541,18 @@ class Training:
         self.run_t0, self.run_step0 = time.perf_counter(), state.step
         self.range_checked = False
         self.last_lr = schedule(state.step)
+        every = cfg.eval.every_minutes * 60.0
+        # the next mark of the training clock at which to evaluate (marks already passed before a resume are done)
+        self.next_eval_s = (math.floor(state.train_seconds / every) + 1) * every if every > 0 else math.inf
 
     # -- the loop ----------------------------------------------------------------------------------
 
     def fit(self) -> None:
         """Train from the current step to ``stop_step``, then evaluate and save.  Raises ``_Stopped`` after
         saving when a SIGTERM arrived.  Collective."""
+        if self.cfg.eval.at_start and self.state.step == 0 and self.val_loader is not None:
+            with sigterm_deferred():
+                self._evaluate(0)
         while self.state.step < self.stop_step:
             batches = self._epoch_batches()
             epoch_end = (self.state.epoch + 1) * self.steps_per_epoch
@@ -551,9 +562,17 @@ class Training:
                 step = self.state.step
                 if outcome.stop:
                     self._stop(step)
+                if outcome.budget_spent:  # every rank agreed: this step is the last
+                    self.stop_step = step
+                    if self.main:
+                        self.console.line(f"train.max_minutes={self.cfg.train.max_minutes:g} spent at step {step}")
                 if step % self.cfg.train.log_every == 0 or step == self.stop_step:
                     self._log(step, outcome.lr)
-                if self._due(self.cfg.eval.every_steps, step) and self.val_loader is not None:
+                if outcome.eval_due:
+                    every = self.cfg.eval.every_minutes * 60.0
+                    self.next_eval_s = (math.floor(self.state.train_seconds / every) + 1) * every
+                if ((outcome.eval_due and step < self.stop_step) or self._due(self.cfg.eval.every_steps, step)) \
+                        and self.val_loader is not None:
                     with sigterm_deferred():
                         self._evaluate(step)
                 if self._due(self.cfg.checkpoint.every_steps, step):
@@ -593,6 +612,7 @@ class Training:
         """One optimizer step over ``accum`` micro-batches.  The ranks agree on the outcome through one
         all-reduce, and the host waits for the device once, for that decision.  Collective."""
         step = self.state.step
+        t_step = time.perf_counter()
         torch.manual_seed(_step_seed(self.cfg.train.seed, step, self.rank))
         lr = self.last_lr = self.schedule(step)
         set_lr(self.optimizer, lr)
@@ -636,10 +656,15 @@ class Training:
         norm_t = (torch.as_tensor(norm, dtype=torch.float64, device=self.device).reshape(())
                   if norm is not None else torch.zeros((), dtype=torch.float64, device=self.device))
         stop = loss_sum.new_full((), 1.0 if self.stop.requested else 0.0)  # a fill, not a host-to-device copy
-        probe = torch.stack([nonfinite, loss_sum, stop, (~torch.isfinite(norm_t)).double()])
+        # The training clock: each rank's own; a mark passed on any rank counts for all (the sums below).
+        clock = self.state.train_seconds + (time.perf_counter() - t_step)
+        budget = self.cfg.train.max_minutes * 60.0
+        spent = loss_sum.new_full((), 1.0 if (budget > 0 and clock >= budget) else 0.0)
+        due = loss_sum.new_full((), 1.0 if clock >= self.next_eval_s else 0.0)
+        probe = torch.stack([nonfinite, loss_sum, stop, (~torch.isfinite(norm_t)).double(), spent, due])
         if self.world > 1:
             probe = self.acc.reduce(probe, reduction="sum")
-        bad_loss, loss, stops, bad_norm, norm_v = torch.cat([probe, norm_t.reshape(1)]).tolist()  # the host sync
+        bad_loss, loss, stops, bad_norm, spent, due, norm_v = torch.cat([probe, norm_t.reshape(1)]).tolist()  # the host sync
         skipped = ds_bad or bad_loss > 0 or (bad_norm > 0 and not self.is_deepspeed)
         if self.is_deepspeed:
             self.optimizer.step()  # a no-op: DeepSpeed stepped inside backward
@@ -654,8 +679,9 @@ class Training:
         self.optimizer.zero_grad(set_to_none=True)
         if not skipped and math.isfinite(norm_v):
             self.window.grad_norm_max = max(self.window.grad_norm_max, norm_v)
+        self.state.train_seconds += time.perf_counter() - t_step
         return StepOutcome(loss=float("nan") if skipped else loss / self.world / self.accum, skipped=skipped,
-                           stop=stops > 0, lr=lr)
+                           stop=stops > 0, lr=lr, budget_spent=spent > 0, eval_due=due > 0)
 
     def _account(self, outcome: StepOutcome) -> None:
         """Advance the counters after a step; count skipped steps and stop after too many in a row."""
@@ -738,7 +764,8 @@ class Training:
         self.result.eval_metrics = res.metrics
         if acc.is_main_process:
             self.console.line(res.summary())
-            publish(res, self.run_dir / "eval" / f"step-{step:08d}", self.tracker)
+            publish(res, self.run_dir / "eval" / f"step-{step:08d}", self.tracker,
+                    extra={"train_minutes": self.state.train_seconds / 60.0})
         return res
 
     def _save(self, step: int) -> None:
@@ -800,7 +827,7 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
     rank, world, main = acc.process_index, acc.num_processes, acc.is_main_process
     on_gpu = acc.device.type == "cuda"
     train_dir, val_dir = cfg.data.train_dir(), cfg.data.val_dir()
-    need_val = cfg.eval.every_steps > 0 or cfg.eval.at_end
+    need_val = cfg.eval.every_steps > 0 or cfg.eval.every_minutes > 0 or cfg.eval.at_start or cfg.eval.at_end
 
     # -- 1. data -----------------------------------------------------------------------------------
     def check_data():
