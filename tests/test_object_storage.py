@@ -247,3 +247,34 @@ def test_https_prefix_is_read_with_range_requests(s3, local_set, moto):
     assert any(r.range and r.status == 206 for r in proxy.requests("GET", "/shard-000002.tar"))
     with pytest.raises(ValueError, match="read-only"):
         write_shards(RandomPairs(2), http_url, samples_per_shard=1, progress=False)
+
+
+def test_training_from_an_s3_prefix_equals_training_from_the_local_copy(s3, synthetic_shards, tmp_path):
+    """`--shards s3://bucket/prefix` holding train/ and val/: the trainer reads the manifests, checks the
+    image size from the first shard and streams the epoch from the bucket; with the same seed the losses
+    and final weights equal a run on the local folder (catches a DataConfig path that drops the URL's
+    '//', a check that looks on the local disk, a loader that ignores the prefix)."""
+    from pipeline.train.config import load_config
+    from pipeline.train.trainer import run
+
+    bucket, _ = s3
+    prefix = f"s3://{bucket}/synthetic"
+    for split in ("train", "val"):
+        upload(synthetic_shards, storage.join(prefix, split))
+    local_root = tmp_path / "local"
+    for split in ("train", "val"):
+        (local_root / split).parent.mkdir(parents=True, exist_ok=True)
+        (local_root / split).symlink_to(synthetic_shards)
+    results = []
+    for name, shards in (("s3", prefix), ("local", str(local_root))):
+        cfg = load_config(Path(__file__).resolve().parents[1] / "jobs/configs/synthetic.yaml", [
+            "--set", f"data.shards={shards}", "--set", f"runs_dir={tmp_path / 'runs'}", "--run", name,
+            "--set", "train.max_steps=2", "--set", "eval.every_steps=0", "--set", "eval.num_vis=0",
+            "--set", "tracking.enabled=false", "--set", "train.progress_bar=false", "--set", "data.num_workers=1",
+            "--set", "data.val_num_workers=1", "--set", f"data.cache_dir={tmp_path / ('cache-' + name)}"])
+        results.append(run(cfg))
+    s3_run, local_run = results
+    assert s3_run.status == local_run.status == "FINISHED"
+    assert s3_run.losses == local_run.losses and s3_run.param_digest == local_run.param_digest
+    assert s3_run.eval_metrics == local_run.eval_metrics
+    assert list((tmp_path / "cache-s3").glob("*.tar"))  # the bucket's shards were read (and cached)

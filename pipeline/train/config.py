@@ -62,12 +62,20 @@ class DataConfig:
     jitter: ColorJitter = field(default_factory=ColorJitter)
     prefetch_factor: int = 2
     pin_memory: bool = True  # only takes effect on GPU (the trainer turns it off on CPU)
+    # with shards in object storage (data.shards = s3://bucket/prefix or https://...): keep each shard
+    # read here too, named by its sha256, so later epochs read the local copy ("" = stream every epoch)
+    cache_dir: str = ""
 
-    def train_dir(self) -> Path:
-        return Path(self.shards) / self.train_split
+    def train_dir(self) -> str:
+        """The training shard set: a folder, or an ``s3://`` / ``https://`` prefix (pipeline/storage.py)."""
+        from pipeline import storage
 
-    def val_dir(self) -> Path:
-        return Path(self.shards) / self.val_split
+        return storage.join(self.shards, self.train_split)
+
+    def val_dir(self) -> str:
+        from pipeline import storage
+
+        return storage.join(self.shards, self.val_split)
 
 
 @dataclass

@@ -57,6 +57,7 @@ from pathlib import Path
 import torch
 
 from pipeline.loader import STAT_KEYS, LoaderConfig, batch_to_device, build_loader
+from pipeline import storage
 from pipeline.schema import CAMERA_RINGS
 from pipeline.fileio import write_atomic
 from pipeline.train.checkpoint import CheckpointManager
@@ -308,22 +309,23 @@ def _min_over_ranks(acc, t: torch.Tensor) -> torch.Tensor:
 # ----------------------------------------------------------------------------- checks before anything is written
 
 
-def _check_shards(split: str, path: Path) -> None:
-    if not (path / "manifest.json").is_file():
+def _check_shards(split: str, path: str) -> None:
+    if not storage.exists(storage.join(path, "manifest.json")):
         raise MissingShardsError(split, path)
 
 
 def shard_image_size(shard_dir: str | os.PathLike) -> tuple[int, int]:
-    """(H, W) of a shard set's images, from the JSON metadata of its first readable sample."""
-    shard_dir = Path(shard_dir)
+    """(H, W) of a shard set's images, from the JSON metadata of its first readable sample (a folder or
+    an object-storage prefix: only the start of one shard is read)."""
+    shard_dir = str(shard_dir)
     manifest = read_manifest(shard_dir)
     problems = []
     for entry in manifest["shards"]:
         if entry["samples"] == 0:
             continue
-        path = shard_dir / entry["name"]
+        path = storage.join(shard_dir, entry["name"])
         try:
-            with tarfile.open(path, "r|") as tar:
+            with storage.open_stream(path) as stream, tarfile.open(fileobj=stream, mode="r|") as tar:
                 for member in tar:
                     if member.isfile() and split_member_name(member.name)[1] == "json":  # not <key>.crc.json
                         h, w = json.load(tar.extractfile(member))["image_size"]
@@ -393,10 +395,11 @@ class _Console:
             self.bar.close()
 
 
-def _loader_cfg(cfg: TrainConfig, path: Path, train: bool, on_gpu: bool) -> LoaderConfig:
+def _loader_cfg(cfg: TrainConfig, path: str, train: bool, on_gpu: bool) -> LoaderConfig:
     d = cfg.data
     return LoaderConfig(
         shards=str(path),
+        cache_dir=d.cache_dir or None,
         batch_size=d.batch_size if train else d.val_batch_size,
         num_workers=d.num_workers if train else d.val_num_workers,
         seed=cfg.train.seed,
