@@ -417,3 +417,45 @@ def test_evaluate_job_bad_input_exits_2_and_writes_nothing(trained, tmp_path, ca
     assert not any(p.name.startswith(".tmp-") for p in (run_dir / "eval").iterdir())
     assert len(client.search_runs([exp_id])) == n_runs
     assert not (tmp_path / "typo.db").exists()
+
+
+class ScaledOracle(torch.nn.Module):
+    """depth = scale x the target frame's ground truth (which the batches encode in the images: 2 + 150 x
+    mean RGB); pose = the batches' known odometry.  Closed-form metrics: AbsRel = |scale - 1|, RMSE log =
+    |log scale|, δ<1.25 = 1 for scale < 1.25, pose errors 0."""
+
+    def __init__(self, scale: float, T: torch.Tensor):
+        super().__init__()
+        self.scale, self.T = scale, T
+
+    def forward(self, images, K, E):
+        d = self.scale * (2.0 + 150.0 * images.mean(dim=3, keepdim=True))
+        return {"depth": [d], "T_src_tgt": self.T.expand(images.shape[0], 4, 4).clone()}
+
+
+def test_an_oracle_at_a_known_scale_and_the_true_pose_scores_the_closed_form():
+    """Catches: the source frame's depth evaluated against the target's LiDAR (the frames' images differ,
+    so the ratio is no longer the scale), LiDAR of the wrong frame, an inverted odometry ground truth
+    (inv(T0) T1 instead of inv(T1) T0: the oracle's pose error would be twice the motion), a scale
+    error in the metric formulas."""
+    from semismd.geometry import pose_vec_to_mat
+
+    T_src_tgt = pose_vec_to_mat(torch.tensor([[0.0, 0.0, 0.05]]), torch.tensor([[1.3, -0.2, 0.0]]))[0].double()
+    batches = _batches(n_batches=2, B=2, seed=3)
+    for b in batches:
+        B = b["images"].shape[0]
+        gt = 2.0 + 150.0 * b["images"].mean(dim=3, keepdim=True)  # [B,2,N,1,H,W], both frames' own truth
+        sparse = torch.rand(gt.shape, generator=torch.Generator().manual_seed(1)) < 0.2
+        b["depth"] = torch.where(sparse, gt, torch.zeros_like(gt))
+        T0 = pose_vec_to_mat(torch.tensor([[0.0, 0.0, 0.3]] * B), torch.tensor([[5.0, 2.0, 0.0]] * B)).double()
+        b["T_world_ego"] = torch.stack([T0, T0 @ torch.linalg.inv(T_src_tgt)], dim=1)  # inv(T1) @ T0 = T_src_tgt
+    for scale in (1.0, 1.1, 0.85):
+        res = evaluate(ScaledOracle(scale, T_src_tgt.float()), ListLoader(batches, 4), OneProcess(),
+                       EvalSpec(CAMS, max_depths=(200.0,)))
+        m = res.metrics
+        for cam in CAMS + ("all",):
+            assert m[f"val/{cam}/abs_rel"] == pytest.approx(abs(scale - 1), abs=1e-6), (scale, cam)
+            assert m[f"val/{cam}/rmse_log"] == pytest.approx(abs(np.log(scale)), abs=1e-5), (scale, cam)
+            assert m[f"val/{cam}/a1"] == 1.0
+        assert m["val/pose/trans_err_m"] == pytest.approx(0.0, abs=1e-6)
+        assert m["val/pose/rot_err_deg"] == pytest.approx(0.0, abs=1e-3)

@@ -238,19 +238,6 @@ def test_balance_anchor_is_one_without_depth():
 
 
 # ------------------------------------------------------------------------------ SemiSMDLoss
-class _FrozenEncoder(torch.nn.Module):
-    """Stand-in for the frozen SAM encoder: a fixed conv + pooling to a 8x8 grid."""
-
-    def __init__(self):
-        super().__init__()
-        self.conv = torch.nn.Conv2d(3, 8, 3, padding=1)
-        for p in self.parameters():
-            p.requires_grad_(False)
-
-    def forward(self, x):
-        return torch.nn.functional.adaptive_avg_pool2d(torch.tanh(self.conv(x)), 8)
-
-
 def test_semismd_loss_full_terms_gradients_and_semantic_frozen():
     torch.manual_seed(0)
     batch, dense, _, T_cam = _synthetic_batch(B=1)
@@ -259,7 +246,9 @@ def test_semismd_loss_full_terms_gradients_and_semantic_frozen():
         d.requires_grad_(True)
     aa = torch.zeros(1, 6, 3, requires_grad=True)
     out["T_cam"] = geo.pose_vec_to_mat(aa, torch.zeros(1, 6, 3)) @ T_cam
-    enc = _FrozenEncoder()
+    from semismd.model import TinySemanticEncoder
+
+    enc = TinySemanticEncoder()  # the project's own small frozen encoder (MobileSAM's contract)
     loss_fn = L.SemiSMDLoss(L.LossConfig())
     total, terms = loss_fn(out, batch, sam_encoder=enc)
     for k in L.LOSS_NAMES:
@@ -270,7 +259,7 @@ def test_semismd_loss_full_terms_gradients_and_semantic_frozen():
     total.backward()
     assert all(d.grad is not None and d.grad.abs().sum() > 0 for d in out["depth"])
     assert aa.grad.abs().sum() > 0
-    assert enc.conv.weight.grad is None
+    assert all(p.grad is None for p in enc.parameters())
     # semantic loss alone also reaches the pose through the warp
     aa.grad = None
     out2 = dict(out, T_cam=geo.pose_vec_to_mat(aa, torch.zeros(1, 6, 3)) @ T_cam)
@@ -281,7 +270,7 @@ def test_semismd_loss_full_terms_gradients_and_semantic_frozen():
     assert terms2["disabled"] == ["depth", "curvature", "reprojection"]
     assert t2.item() == pytest.approx(3.0)   # anchor 1 when L_d is off: lambda_4 * 1
     # a trainable encoder is refused
-    enc.conv.weight.requires_grad_(True)
+    enc.patch.weight.requires_grad_(True)
     with pytest.raises(ValueError, match="frozen"):
         only_sem(out2, batch, sam_encoder=enc)
     with pytest.raises(ValueError, match="sam_encoder"):
