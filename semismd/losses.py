@@ -321,7 +321,10 @@ def reprojection_loss(tgt_image: torch.Tensor, src_image: torch.Tensor, depth_pr
             there, so the coarse levels see motions of f times more pixels (coarse to fine).
     Returns:
         (scalar fp32, list per prediction of {"warped" [M,3,h,w], "valid" [M,1,h,w]}) where
-        valid = in view, in front, usable in the target and landing on usable source pixels.
+        valid = in view, in front, usable in the target and landing on usable source pixels.  The
+        loss is the mean over the target's usable pixels of the photometric error of the warped
+        source where valid, and elsewhere of the unwarped source (a constant, no gradient), so no
+        motion can lower the loss by taking pixels out of view.
     """
     if mode not in PYRAMID_MODES:
         raise ValueError(f"reprojection_loss: mode must be one of {PYRAMID_MODES}, got {mode!r}")
@@ -352,7 +355,14 @@ def reprojection_loss(tgt_image: torch.Tensor, src_image: torch.Tensor, depth_pr
             valid = in_view * tmask
             if src_bad is not None:
                 valid = valid * (warped_all[:, 3:].detach() < 0.5).float()
-            err, _ = _masked_mean(photometric_error(tgt, warped, l1_weight), valid)
+            # A usable target pixel without a correspondence (out of view, behind the camera, landing on
+            # sky or ego body) is not dropped from the mean but counts with the error of the unwarped
+            # comparison, a constant: dropping it would make "move everything out of view" a zero-loss
+            # minimum (measured: an ego motion of 50 m up scored 0.0 against 0.10 for the true one).
+            with torch.no_grad():
+                unexplained = photometric_error(tgt, src, l1_weight)
+            per_pixel = torch.where(valid > 0.5, photometric_error(tgt, warped, l1_weight), unexplained)
+            err, _ = _masked_mean(per_pixel, tmask)
             total = total + err
             per_scale.append({"warped": warped, "valid": valid})
         return total, per_scale

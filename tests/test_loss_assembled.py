@@ -59,13 +59,14 @@ def _camera_motion(batch, P):
 
 # --------------------------------------------------------------------------------- reprojection
 
-@pytest.mark.parametrize("levels,factor_inverse,factor_pose", [(1, 3.5, 1.8), (LEVELS, 2.5, 1.3)])
+@pytest.mark.parametrize("levels,factor_inverse,factor_pose", [(1, 2.2, 1.4), (LEVELS, 1.8, 1.15)])
 def test_exact_depth_and_motion_reproject_far_better_than_the_usual_wiring_bugs(world, levels, factor_inverse,
                                                                                    factor_pose):
     """The assembled reprojection term on exact geometry against the bugs that would still 'train': the
     inverse camera motion and a plausible pose error (30 cm, 1 degree of yaw).  Measured ratios to the
-    exact value: full size 5.0, 2.4, 2.3; summed over the four levels 3.9, 1.6, 1.5 (the coarse levels
-    have a floor: a warped block-mean image is not the block mean of the warped image).  The target
+    exact value: full size 3.0, 1.7, 1.7; summed over the four levels 2.4, 1.35, 1.24 (pixels without a
+    correspondence add a constant; the coarse levels have a floor: a warped block-mean image is not the
+    block mean of the warped image).  The target
     depth warps, never the source's: garbage in the source frame's depth changes nothing, garbage in
     the target's does (consecutive frames' depths are too alike to tell apart by the loss's value)."""
     batch, dense, T_src_tgt, T_cam = world
@@ -100,7 +101,8 @@ def _reference_level(tgt, src, depth, K, T, tgt_ok, src_ok, l1_weight=0.2):
     source there (bilinear, replicated border: grid_sample's align_corners=True + border); a pixel is
     valid when the point is in front, lands inside the source between its first and last pixel centres,
     is usable in the target and lands on usable source pixels (the warped 'unusable' fraction < 0.5).
-    The error is l1_weight * L1 + (1 - l1_weight) * clip((1 - SSIM) / 2) with scipy's SSIM.
+    The error is l1_weight * L1 + (1 - l1_weight) * clip((1 - SSIM) / 2) with scipy's SSIM, of the warped
+    source where valid and of the unwarped source elsewhere, over the usable target pixels.
     Returns (sum, count)."""
     import cv2
 
@@ -121,12 +123,16 @@ def _reference_level(tgt, src, depth, K, T, tgt_ok, src_ok, l1_weight=0.2):
     s = src.double().numpy()
     warped = np.stack([remap(s[c]) for c in range(3)])
     src_bad = remap(1.0 - src_ok.double().numpy())
-    valid = inside.reshape(h, w) & (tgt_ok.numpy() > 0.5) & (src_bad < 0.5)
+    usable = tgt_ok.numpy() > 0.5
+    valid = inside.reshape(h, w) & usable & (src_bad < 0.5)
     t = tgt.double().numpy()
-    l1 = np.abs(t - warped).mean(0)
-    dssim = np.clip((1 - _ssim_box(t, warped)) / 2, 0, 1).mean(0)
-    err = l1_weight * l1 + (1 - l1_weight) * dssim
-    return float(err[valid].sum()), int(valid.sum())
+
+    def error(a, b):
+        return l1_weight * np.abs(a - b).mean(0) + (1 - l1_weight) * np.clip((1 - _ssim_box(a, b)) / 2, 0, 1).mean(0)
+
+    # pixels without a correspondence count with the error of the unwarped source
+    err = np.where(valid, error(t, warped), error(t, s))
+    return float(err[usable].sum()), int(usable.sum())
 
 
 def _block_mean(x, f):
