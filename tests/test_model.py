@@ -524,3 +524,59 @@ def test_untrained_decoder_predicts_init_depth():
             torch.testing.assert_close(d, torch.full_like(d, init), rtol=1e-4, atol=0)
     with pytest.raises(ValueError, match="init_depth"):
         ModelConfig(min_depth=0.1, max_depth=80.0, init_depth=80.0)
+
+
+# --------------------------------------------------------------------------- the pose net's wiring
+
+def _pose_inputs(model, images, K, E):
+    """What reaches the pose net: the frame-stacked pair of each level's first conv (convs_d[l][0]) and
+    the decoder's input, captured by hooks."""
+    seen = {"pairs": {}, "decoder": None}
+    hooks = [model.pose.convs_d[l][0].register_forward_hook(
+        lambda m, inp, out, l=l: seen["pairs"].__setitem__(l, inp[0].detach().clone())) for l in range(5)]
+    hooks.append(model.pose.decoder[0].register_forward_hook(
+        lambda m, inp, out: seen.__setitem__("decoder", inp[0].detach().clone())))
+    with torch.no_grad():
+        model(images, K, E)
+    for h in hooks:
+        h.remove()
+    return seen
+
+
+def test_one_cameras_source_image_reaches_the_pose_net_for_that_camera_only():
+    """Camera n's target is paired with camera n's source: perturbing the source image of camera 2
+    changes the pose decoder's input of camera 2 and of no other camera (ST off, the only module that
+    mixes cameras on purpose).  Catches a camera pairing off by one or a frame/camera reshape mix-up."""
+    torch.manual_seed(0)
+    model = SemiSMD(ModelConfig(**SMALL, use_stst=False, use_sam=False)).eval()
+    images, K, E = make_batch(2, seed=5)
+    base = _pose_inputs(model, images, K, E)["decoder"]  # [B*N, L*P, h, w], rows b*N + n
+    poked = images.clone()
+    poked[1, 1, 2] = torch.rand(poked[1, 1, 2].shape, generator=torch.Generator().manual_seed(9))
+    after = _pose_inputs(model, poked, K, E)["decoder"]
+    changed = [(i // 6, i % 6) for i in range(12) if not torch.equal(base[i], after[i])]
+    assert changed == [(1, 2)]
+
+
+def test_the_frames_reach_the_pose_net_target_first():
+    """Each level's fusion conv sees [target, source] stacked on channels: swapping the two frames of the
+    input swaps the two halves exactly (ST off: per-image features do not depend on the frame index).
+    Catches the frames stacked in the wrong order or a camera's frames paired with another camera's."""
+    torch.manual_seed(0)
+    model = SemiSMD(ModelConfig(**SMALL, use_stst=False, use_sam=False)).eval()
+    images, K, E = make_batch(1, seed=6)
+    a = _pose_inputs(model, images, K, E)["pairs"]
+    b = _pose_inputs(model, images.flip(1), K.flip(1), E)["pairs"]
+    for l in range(5):
+        C = a[l].shape[1] // 2
+        torch.testing.assert_close(b[l][:, :C], a[l][:, C:])
+        torch.testing.assert_close(b[l][:, C:], a[l][:, :C])
+        assert not torch.allclose(a[l][:, :C], a[l][:, C:])  # the frames differ, so the check has teeth
+    # and the first half is the target: perturbing camera 3's target changes only the first half of row 3
+    poked = images.clone()
+    poked[0, 0, 3] = 1.0 - poked[0, 0, 3]
+    c = _pose_inputs(model, poked, K, E)["pairs"]
+    for l in range(5):
+        C = a[l].shape[1] // 2
+        assert not torch.equal(c[l][3, :C], a[l][3, :C]) and torch.equal(c[l][3, C:], a[l][3, C:])
+        assert torch.equal(c[l][[0, 1, 2, 4, 5]], a[l][[0, 1, 2, 4, 5]])
