@@ -55,7 +55,9 @@ def depth_errors(pred: torch.Tensor, gt: torch.Tensor, min_depth: float, max_dep
     g = g[valid]
     p = p[valid]
     if median_scale:
-        p = p * (g.median() / p.median().clamp_min(1e-12))
+        # numpy's median (the mean of the two middle values for an even count), as Monodepth2's
+        # np.median(gt) / np.median(pred); torch's median() would take the lower one
+        p = p * (torch.quantile(g, 0.5) / torch.quantile(p, 0.5).clamp_min(1e-12))
     p = p.clamp(min_depth, max_depth)
     thresh = torch.maximum(g / p, p / g)
     return {

@@ -642,3 +642,21 @@ def test_shards_of_an_older_schema_are_refused_with_the_rebuild_command(tmp_path
     assert str(tmp_path / "manifest.json") in str(e.value) and "schema_version 1" in str(e.value)
     assert (f"python jobs/build_shards.py synthetic --out {tmp_path} --scenes 1 --frames-per-scene 2 --height 32 "
             f"--width 64 --seed 2 --split train --samples-per-shard 1 --replace-older-schema") in str(e.value)
+
+
+def test_augmentation_differs_between_epochs_and_repeats_for_the_same_seed_and_epoch(tmp_path):
+    """One shard, one worker, no shuffle buffer: the samples come in the same order every epoch, so a
+    difference between epochs can only come from the jitter's seed.  Catches a jitter seeded without the
+    epoch (every epoch sees the same colours) or not seeded at all (a rerun differs)."""
+    write_shard_set(tmp_path, [3], sky=False)
+    cfg = L.LoaderConfig(str(tmp_path), batch_size=1, num_workers=1, shuffle_buffer=0, seed=4, augment=True,
+                         jitter=L.ColorJitter(p=1.0))
+    def images(epoch):
+        _, batches, keys = run_epoch(cfg, 0, 1, epoch)
+        return keys, [b["images"] for b in batches]
+    k0, e0 = images(0)
+    k1, e1 = images(1)
+    k1b, e1b = images(1)
+    assert k0 == k1 == k1b  # same order: only the augmentation can differ
+    assert all(not torch.equal(a, b) for a, b in zip(e0, e1))
+    assert all(torch.equal(a, b) for a, b in zip(e1, e1b))

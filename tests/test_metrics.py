@@ -204,3 +204,33 @@ def test_load_state_tensor_rejects_mismatch():
         acc.load_state_tensor(torch.zeros(3, dtype=torch.int64))
     with pytest.raises(ValueError, match="unique"):
         DepthMetricAccumulator(["A", "A"])
+
+
+def test_median_scaled_accumulator_is_the_mean_of_per_image_median_scaled_errors_in_numpy():
+    """The labelled median-scaled variant: per image, pred x np.median(gt) / np.median(pred) over the
+    valid pixels (Monodepth2's ratio), then clamped and scored; per camera the mean over images.
+    Written out in numpy; catches a ratio inverted, a median over all pixels instead of the valid ones,
+    torch's lower median for even counts, the scale applied after clamping."""
+    acc = DepthMetricAccumulator(CAMS, 0.1, 80.0, median_scaled=True)
+    batches = _random_eval_batches()
+    per_cam = {c: [] for c in CAMS}
+    for pred, gt in batches:
+        acc.update(pred, gt)
+        for b in range(pred.shape[0]):
+            for n, c in enumerate(CAMS):
+                g = gt[b, n, 0].double().numpy()
+                p = pred[b, n, 0].double().numpy()
+                m = (g > 0.1) & (g < 80)
+                if not m.any():
+                    continue
+                g, p = g[m], p[m]
+                p = np.clip(p * np.median(g) / np.median(p), 0.1, 80.0)
+                th = np.maximum(g / p, p / g)
+                per_cam[c].append([np.mean(np.abs(g - p) / g), np.mean((g - p) ** 2 / g), np.sqrt(np.mean((g - p) ** 2)),
+                                   np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)), np.mean(th < 1.25),
+                                   np.mean(th < 1.25**2), np.mean(th < 1.25**3)])
+    res = acc.compute(median_scaled=True)
+    for c in CAMS:
+        ref = np.mean(per_cam[c], axis=0)
+        np.testing.assert_allclose([res[c][k] for k in DEPTH_METRICS], ref, atol=2e-7, err_msg=c)
+    assert res["all"]["abs_rel"] != acc.compute()["all"]["abs_rel"]  # the variant is not the metric table
