@@ -36,7 +36,7 @@ if str(REPO_ROOT) not in sys.path:  # run as a script from a checkout without th
 
 from pipeline.writer import ShardSetMismatchError, ManifestError, verify, write_shards  # noqa: E402
 
-SIZE_MULTIPLE = 32  # the network downsamples by 2^5 (pipeline/train and semismd refuse other sizes)
+from semismd.model.semismd import image_size_problem  # noqa: E402  (the network's size rule, in one place)
 
 
 def add_writer_options(p: argparse.ArgumentParser, default_out=None) -> None:
@@ -194,18 +194,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_image_size(args: argparse.Namespace) -> None:
-    """ValueError naming the flags unless --height and --width are positive multiples of SIZE_MULTIPLE."""
+    """ValueError naming the flags unless the network takes --height x --width images
+    (``semismd.model.image_size_problem``: multiples of 32, at least 64)."""
     h, w = getattr(args, "height", None), getattr(args, "width", None)
     if h is None or w is None:
         return
-    bad = [f"--{name} {v}" for name, v in (("height", h), ("width", w)) if v < SIZE_MULTIPLE or v % SIZE_MULTIPLE]
-    if bad:
-        def near(v):
-            return max(SIZE_MULTIPLE, round(v / SIZE_MULTIPLE) * SIZE_MULTIPLE)
-
-        raise ValueError(f"{' and '.join(bad)}: image sizes must be positive multiples of {SIZE_MULTIPLE} "
-                         f"(the network's stride; training would fail at its first step), e.g. "
-                         f"--height {near(h)} --width {near(w)}")
+    problem = image_size_problem(h, w)
+    if problem:
+        ok_h, ok_w = image_size_problem(h, 64) is None, image_size_problem(64, w) is None
+        flags = " and ".join(f"--{n} {v}" for n, v, ok in (("height", h, ok_h), ("width", w, ok_w)) if not ok)
+        raise ValueError(f"{flags}: {problem} (training would fail at its first step)")
 
 
 def main(argv: list[str] | None = None) -> int:

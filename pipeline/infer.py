@@ -216,8 +216,11 @@ def read_image_folder(folder: str | os.PathLike, cameras: list[str], dataset: st
         imgs.append(img), prevs.append(prev), Ks.append(K), Es.append(E), masks.append(mask)
     h0, w0 = in_size
     oh, ow = size or (h0, w0)
-    if oh % 32 or ow % 32:
-        raise InferInputError(f"images are {w0}x{h0}: the network needs sizes that are multiples of 32; "
+    from semismd.model import image_size_problem
+
+    problem = image_size_problem(oh, ow)
+    if problem:
+        raise InferInputError(f"images of {w0}x{h0} px (width x height) at the network: {problem}; "
                               f"pass --size HxW (e.g. --size 448x800)")
     rs = lambda a, interp=cv2.INTER_AREA: a if (oh, ow) == (h0, w0) else cv2.resize(a, (ow, oh), interpolation=interp)  # noqa: E731
     K_net = np.stack([crop_resize_K(K, (0, 0), (h0, w0), (oh, ow)) for K in Ks])

@@ -89,10 +89,12 @@ def test_output_shapes(B, head, scales):
     assert out["translation"].abs().max() < 0.1 and out["axisangle"].abs().max() < 2e-3
 
 
-@pytest.mark.parametrize("h,w", [(64, 100), (72, 96), (48, 64)])
-def test_sizes_not_multiple_of_32_are_refused(h, w):
+@pytest.mark.parametrize("h,w", [(64, 100), (72, 96), (48, 64), (32, 64), (64, 32)])
+def test_sizes_the_network_cannot_take_are_refused(h, w):
+    """Multiples of 32 and at least 64: at 32 the coarsest level is one pixel and the decoder's reflection
+    padding fails deep inside the forward (found by the ablation test at 32x64)."""
     model = SemiSMD(ModelConfig(**SMALL))
-    with pytest.raises(ValueError, match=f"H={h}, W={w} must be multiples of 32"):
+    with pytest.raises(ValueError, match=f"image size {h}x{w} .*multiples of 32 .* at least 64"):
         model(*make_batch(1, h=h, w=w))
 
 

@@ -170,3 +170,124 @@ def test_missing_weight_file_fails_before_a_run_folder_exists(tmp_path, syntheti
     with pytest.raises(ConfigError, match=r"model.resnet_weights.*nope\.pth"):
         run(cfg)
     assert not (tmp_path / "runs").exists()
+
+
+# --------------------------------------------------------------------------- the paper's ablations
+
+ABLATIONS = {  # the switches of Tables III and IV, written down from the paper
+    "t3-1": dict(use_stst=False, use_sam=False, use_depth_in_pose=False, use_semantic=False),
+    "t3-2": dict(use_stst=True, use_sam=False, use_depth_in_pose=False, use_semantic=False),
+    "t3-3": dict(use_stst=True, use_sam=True, use_depth_in_pose=False),
+    "t3-4": dict(use_stst=True, use_sam=True, use_depth_in_pose=True),
+    "t4-5": dict(use_depth=False),
+    "t4-6": dict(use_curvature=False),
+    "t4-7": dict(use_depth=True, use_curvature=True),
+}
+CPU_MODEL = ["--set", "model.sam_encoder=tiny", "--set", "model.sam_checkpoint=null", "--set", "model.resnet_weights=null",
+             "--set", "model.stst_channels=32", "--set", "model.stst_height=4", "--set", "model.stst_width=6",
+             "--set", "model.pose_channels=16"]
+
+
+def _tiny_batch():
+    import numpy as np
+    import torch
+
+    from pipeline.sources.synthetic import SyntheticSpec, SyntheticWorld
+    p = SyntheticWorld(1, 2, 64, 64, seed=0, lidar_beams=8, lidar_azimuth_steps=128).render(SyntheticSpec(0, 1)).pair
+    f = lambda a: torch.from_numpy(np.ascontiguousarray(a)).float()[None]  # noqa: E731
+    return {"images": f(p.images).permute(0, 1, 2, 5, 3, 4) / 255.0, "K": f(p.K), "E": f(p.E),
+            "depth": f(p.depth)[:, :, :, None], "prior": f(p.prior)[:, :, :, None], "sky": f(p.sky)[:, :, :, None],
+            "occ": torch.zeros(1, 6, 1, 64, 64), "has_depth": torch.tensor([True]), "has_prior": torch.tensor([True]),
+            "has_sky": torch.tensor([True]), "has_occ": torch.tensor([False]), "depth_range": torch.tensor([[0.1, 80.0]])}
+
+
+@pytest.mark.parametrize("recipe", ["nuscenes.yaml", "ddad.yaml", "synthetic.yaml"])
+def test_every_recipe_with_every_ablation_builds_what_it_says_and_takes_a_step(recipe):
+    """Each shipped recipe under each named ablation: the switches are the paper's (written down above),
+    a switched-off module has no parameters, and (synthetic recipe) one optimiser step of the model on the loss runs at
+    64x64 (the MobileSAM recipes with the tiny stand-in: no weight files here).  Catches an ablation file
+    that flips the wrong switch, a module built although switched off, a combination that crashes."""
+    import torch
+
+    from semismd.losses import SemiSMDLoss
+    from semismd.model import SemiSMD
+
+    torch.set_num_threads(1)
+    batch = _tiny_batch()
+    for name, want in ABLATIONS.items():
+        cfg = load_config(REPO / "jobs/configs" / recipe, ["--ablation", name, *CPU_MODEL])
+        assert cfg.ablation == name
+        for k, v in want.items():
+            section = cfg.model if hasattr(cfg.model, k) else cfg.loss
+            assert getattr(section, k) is v, (recipe, name, k)
+        torch.manual_seed(0)
+        model = SemiSMD(cfg.model)
+        prefixes = {n.split(".")[0] for n, _ in model.named_parameters()}
+        assert ("stst" in prefixes) == cfg.model.use_stst and ("adapter" in prefixes) == cfg.model.use_sam
+        assert ("sam" in prefixes) == cfg.model.use_sam
+        assert any(n.startswith("pose.align.") for n, _ in model.named_parameters()) == cfg.model.use_depth_in_pose
+        if recipe != "synthetic.yaml":
+            continue  # the step: once per ablation is enough (the recipes' models differ only in size here)
+        out = model(batch["images"], batch["K"], batch["E"])
+        total, terms = SemiSMDLoss(cfg.loss)(out, batch, model.sam_features if cfg.loss.use_semantic else None)
+        opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], 1e-4)
+        total.backward()
+        opt.step()
+        assert torch.isfinite(total) and sorted(terms["disabled"]) == sorted(
+            k for k in ("depth", "curvature", "reprojection", "semantic") if not getattr(cfg.loss, f"use_{k}"))
+
+
+@pytest.mark.parametrize("names", [pytest.param(["t3-1", "t4-5"]),
+                                   pytest.param(sorted(ABLATIONS), marks=pytest.mark.slow)])
+def test_each_ablation_trains_a_step_through_the_job_and_is_recorded_for_the_comparison(tmp_path, synthetic_shards,
+                                                                                       names):
+    """Through the trainer: ablations of the synthetic recipe run a step on synthetic shards and their
+    names reach MLflow as the param `ablation` and the tag `recipe` (what compare_runs labels rows by).
+    Two in the default suite (one per table), all seven with -m slow."""
+    from mlflow import MlflowClient
+
+    from pipeline.train.trainer import run
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    shards = ["--set", f"data.shards={synthetic_shards.parent}", "--set", f"data.train_split={synthetic_shards.name}",
+              "--set", f"data.val_split={synthetic_shards.name}"]
+    for name in names:
+        cfg = load_config(REPO / "jobs/configs/synthetic.yaml", shards + [
+            "--ablation", name, "--run", name, "--set", f"runs_dir={tmp_path / 'runs'}", "--set", "train.max_steps=1",
+            "--set", "eval.at_end=false", "--set", "eval.every_steps=0", "--set", f"tracking.tracking_uri={uri}",
+            "--set", "train.progress_bar=false", "--set", "data.num_workers=0"])
+        res = run(cfg)
+        assert res.status == "FINISHED" and res.step == 1
+        r = MlflowClient(uri).get_run(res.mlflow_run_id)
+        assert r.data.params["ablation"] == name and r.data.tags["recipe"] == name
+
+
+def test_switch_combinations_that_cannot_run_are_refused_before_any_write(tmp_path, synthetic_shards, capsys):
+    """model.use_sam=false with the semantic loss on crashed at the first step: the job refuses it with exit 2,
+    naming the keys to change, before a run folder or an MLflow store exists.  The README's no-SAM
+    instruction (--ablation t3-1, or both keys) runs."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("train_synthetic", REPO / "jobs" / "train_synthetic.py")
+    job = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(job)
+    base = ["--shards", str(synthetic_shards.parent), "--set", f"data.train_split={synthetic_shards.name}",
+            "--set", f"data.val_split={synthetic_shards.name}", "--set", f"runs_dir={tmp_path / 'runs'}",
+            "--set", f"tracking.tracking_uri=sqlite:///{tmp_path / 'mlflow.db'}", "--set", "train.max_steps=1",
+            "--set", "eval.at_end=false", "--set", "eval.every_steps=0", "--set", "data.num_workers=0",
+            "--set", "train.progress_bar=false"]
+    bad = [["--set", "model.use_sam=false"],
+           ["--set", "model.depth_head=monodepth2", "--set", "loss.num_scales=5"],
+           ["--set", "loss.num_scales=7"]]
+    for over in bad:
+        rc = job.job_main(base + ["--run", "bad"] + over, recipe=REPO / "jobs/configs/synthetic.yaml",
+                          shard_command=job.shard_command)
+        err = capsys.readouterr().err
+        assert rc == 2 and "config" in err, (over, err)
+        assert not (tmp_path / "runs").exists() and not (tmp_path / "mlflow.db").exists()
+        if over == bad[0]:
+            assert "loss.use_semantic" in err  # the key to change is named
+    for over in (["--ablation", "t3-1"], ["--set", "model.use_sam=false", "--set", "loss.use_semantic=false"]):
+        rc = job.job_main(base + ["--run", over[1].replace("=", "-").replace(".", "-")] + over,
+                          recipe=REPO / "jobs/configs/synthetic.yaml", shard_command=job.shard_command)
+        assert rc == 0, capsys.readouterr().err

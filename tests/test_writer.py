@@ -298,7 +298,7 @@ def test_builder_refuses_sizes_not_multiples_of_32_before_writing(tmp_path, caps
     rc = build_shards.main([command, *extra, "--out", str(out), "--height", "100", "--width", "192",
                             "--no-progress"])
     err = capsys.readouterr().err
-    assert rc == 2 and "--height 100" in err and "multiples of 32" in err and "--width" not in err.split(":")[2]
+    assert rc == 2 and "--height 100" in err and "multiples of 32" in err and "--width" not in err.split(":")[1]
     assert not out.exists()
     rc = build_shards.main([command, *extra, "--out", str(out), "--height", "96", "--width", "150",
                             "--no-progress"])

@@ -32,6 +32,9 @@ train:
   mixed_precision: auto
 eval:
   every_steps: 5000
+  # Table I evaluates DDAD at 200 m, Tables III and IV (the ablations) at 80 m: both in one pass,
+  # logged under val/ and val_80m/
+  max_depths: [200, 80]
 checkpoint:
   every_steps: 2000
   keep_last: 3

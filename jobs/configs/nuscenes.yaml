@@ -1,6 +1,7 @@
 # nuScenes, the paper's recipe (Semi-SMD §IV): Adam, lr 1e-4, 100 epochs, 5
-# warm-up epochs then per-step cosine decay, one sample (12 images) per GPU,
-# D_max 80 m.  Shards: python jobs/build_shards.py nuscenes ... --out shards/nuscenes/<split>
+# warm-up epochs then per-step cosine decay, D_max 80 m.  The paper does not
+# state its batch size: one sample (12 images) per GPU here (README: decisions).
+# Shards: python jobs/build_shards.py nuscenes ... --out shards/nuscenes/<split>
 job: nuscenes
 data:
   dataset: nuscenes

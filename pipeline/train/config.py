@@ -10,7 +10,7 @@ Values are parsed as YAML scalars/lists (``true``, ``2e-4``, ``[1, 2]``) and
 checked against the field's type.  An unknown key anywhere (recipe or command
 line) is refused with an error naming the full dotted key.  The defaults are the
 paper's recipe (Adam, lr 1e-4, 100 epochs, 5 warm-up epochs then per-step cosine
-decay, one sample per GPU).
+decay); the paper does not state its batch size, the default is one sample per GPU.
 
 ``flatten(cfg)`` gives the flat ``{"optim.lr": "0.0001", ...}`` dict logged to
 MLflow as params; ``to_yaml`` / ``load_config(path)`` round-trip exactly.
@@ -53,7 +53,7 @@ class DataConfig:
     shards: str = "shards/nuscenes"
     train_split: str = "train"
     val_split: str = "val"
-    batch_size: int = 1  # samples (frame pairs, 12 images) per GPU, the paper's recipe
+    batch_size: int = 1  # samples (frame pairs, 12 images) per GPU; the paper states none (README: decisions)
     val_batch_size: int = 1
     num_workers: int = 4
     val_num_workers: int = 2
@@ -80,7 +80,7 @@ class DataConfig:
 
 @dataclass
 class OptimConfig:
-    """Adam (the paper), lr per sample-batch of one sample per GPU."""
+    """Adam (the paper: lr 1e-4; it does not say for which batch size)."""
 
     name: str = "adam"  # adam | adamw
     lr: float = 1e-4

@@ -552,10 +552,13 @@ def check_shards(cfg, shard_dir: Path, split: str | None) -> dict:
     if abs(d_max - cfg.model.max_depth) > 1e-6:
         raise ShardMismatchError(f"{where}: samples have depth range D_max {d_max:g} m (sample {meta.get('key')!r} "
                                  f"depth_range) but the model outputs up to model.max_depth={cfg.model.max_depth:g} m")
+    from semismd.model import image_size_problem
+
     h, w = meta.get("image_size", [0, 0])
-    if h % 32 or w % 32:
-        raise ShardMismatchError(f"{where}: images are {h}x{w} (sample {meta.get('key')!r}); the network needs "
-                                 f"multiples of 32: rebuild the shards with --height/--width")
+    problem = image_size_problem(h, w)
+    if problem:
+        raise ShardMismatchError(f"{where}: sample {meta.get('key')!r} has an {problem}: rebuild the shards with "
+                                 f"--height/--width")
     return manifest
 
 

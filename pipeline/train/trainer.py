@@ -69,7 +69,7 @@ from pipeline.train.schedule import build_schedule, set_lr
 from pipeline.train.tracking import Tracker, local_artifact_root, resolve_tracking_uri
 from pipeline.writer import ManifestError, read_manifest, split_member_name
 from semismd.losses import LOSS_NAMES, SemiSMDLoss
-from semismd.model import SemiSMD
+from semismd.model import SemiSMD, image_size_problem
 
 LOG_KEYS = ("total",) + LOSS_NAMES + tuple(f"weight/{n}" for n in LOSS_NAMES)
 # Config keys that say how a launch starts, not what the run is: not MLflow params, never "changed".
@@ -339,10 +339,9 @@ def shard_image_size(shard_dir: str | os.PathLike) -> tuple[int, int]:
 
 def _check_image_size(split: str, path: Path) -> None:
     h, w = shard_image_size(path)
-    if h % 32 or w % 32:
-        raise DataError(f"the {split} shards in {str(path)!r} hold {h}x{w} images: the network needs a height and "
-                        f"width that are multiples of 32 (its five levels halve them five times); rebuild the "
-                        f"shards with e.g. --height {max(32, h // 32 * 32)} --width {max(32, w // 32 * 32)}")
+    problem = image_size_problem(h, w)
+    if problem:
+        raise DataError(f"the {split} shards in {str(path)!r} hold an {problem}: rebuild them with --height/--width")
 
 
 def _build_loader_checked(cfg: TrainConfig, split: str, path: Path, train: bool, on_gpu: bool, rank: int, world: int):
@@ -920,6 +919,8 @@ def _open_run(t: Training) -> None:
     Collective (the run id is broadcast)."""
     cfg, acc, plan, tracker = t.cfg, t.acc, t.plan, t.tracker
     tags = {"job": cfg.job, "dataset": cfg.data.dataset, "run_dir": str(t.run_dir)}
+    if cfg.ablation:  # jobs/compare_runs.py labels the run's row with it (else with the run's name)
+        tags["recipe"] = cfg.ablation
     if plan.forked_from is not None:
         tags.update({"forked_from_run_id": plan.forked_from.get("mlflow_run_id"),
                      "forked_from_run_dir": plan.forked_from["run_dir"], "forked_at_step": t.state.step})

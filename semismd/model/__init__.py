@@ -2,9 +2,9 @@
 STST, depth decoder, depth-enhanced joint pose, and the assembled :class:`SemiSMD`."""
 from .resnet import ResNet34, load_torchvision_resnet34, torchvision_resnet34_shapes
 from .sam import MobileSAMEncoder, SemanticEncoder, TinySemanticEncoder, sam_content_grid
-from .semismd import ModelConfig, SemiSMD
+from .semismd import MIN_SIZE, SIZE_MULTIPLE, ModelConfig, SemiSMD, image_size_problem
 from .tiny_vit import TinyViT, mobilesam_tiny_vit
 
-__all__ = ["ModelConfig", "SemiSMD", "ResNet34", "load_torchvision_resnet34", "torchvision_resnet34_shapes",
+__all__ = ["ModelConfig", "SemiSMD", "image_size_problem", "SIZE_MULTIPLE", "MIN_SIZE", "ResNet34", "load_torchvision_resnet34", "torchvision_resnet34_shapes",
            "SemanticEncoder", "MobileSAMEncoder", "TinySemanticEncoder", "sam_content_grid", "TinyViT",
            "mobilesam_tiny_vit"]

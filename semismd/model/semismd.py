@@ -23,7 +23,22 @@ from .resnet import RESNET34_CHANNELS, ResNet34, load_torchvision_resnet34
 from .sam import MobileSAMEncoder, SemanticEncoder, TinySemanticEncoder
 from .stst import STST
 
-__all__ = ["ModelConfig", "SemiSMD"]
+__all__ = ["ModelConfig", "SemiSMD", "image_size_problem", "SIZE_MULTIPLE", "MIN_SIZE"]
+
+#: Input heights and widths must be multiples of this (five levels halve the image five times) ...
+SIZE_MULTIPLE = 32
+#: ... and at least this: the coarsest level must be 2 pixels wide for the decoder's reflection padding.
+MIN_SIZE = 64
+
+
+def image_size_problem(H: int, W: int) -> str | None:
+    """None if the network takes H x W images, else a sentence saying why not and a size that works."""
+    if H % SIZE_MULTIPLE == 0 and W % SIZE_MULTIPLE == 0 and H >= MIN_SIZE and W >= MIN_SIZE:
+        return None
+    near = lambda v: max(MIN_SIZE, round(v / SIZE_MULTIPLE) * SIZE_MULTIPLE)  # noqa: E731
+    return (f"image size {H}x{W} (height x width): the network needs a height and width that are multiples of "
+            f"{SIZE_MULTIPLE} (its five levels halve them five times) and at least {MIN_SIZE}, e.g. "
+            f"{near(H)}x{near(W)}")
 
 _SAM_ENCODERS = ("mobilesam", "tiny")
 _DEPTH_HEADS = ("paper", "monodepth2")
@@ -201,9 +216,9 @@ class SemiSMD(nn.Module):
         if (G, N) != (cfg.num_frames, cfg.num_cameras):
             raise ValueError(f"SemiSMD: images have G={G}, N={N}; the model is built for "
                              f"G={cfg.num_frames}, N={cfg.num_cameras}")
-        if H % 32 or W % 32:
-            raise ValueError(f"SemiSMD: image size H={H}, W={W} must be multiples of 32 "
-                             f"(e.g. 448x800, 384x640); resize or crop the input")
+        problem = image_size_problem(H, W)
+        if problem:
+            raise ValueError(f"SemiSMD: {problem}; resize or crop the input")
         if K.shape != (B, G, N, 3, 3):
             raise ValueError(f"SemiSMD: K must be [B={B},G={G},N={N},3,3], got {tuple(K.shape)}")
         if E.shape != (B, N, 4, 4):

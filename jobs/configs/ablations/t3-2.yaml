@@ -1,5 +1,5 @@
 # The paper's ablation study, Table III row 2: + ST.
-# Launch on top of a dataset recipe: python jobs/train_ddad.py --ablation t3-2 ...  (README: Ablations)
+# Launch on top of a dataset recipe: python jobs/train_ddad.py --ablation t3-2 ...  (jobs/configs/ablations/README.md)
 table: III
 row: 2
 label: + ST
