@@ -58,7 +58,8 @@ def make_synthetic_source(args: argparse.Namespace):
     from pipeline.sources.synthetic import SyntheticWorld
 
     world = SyntheticWorld(scenes=args.scenes, frames_per_scene=args.frames_per_scene, height=args.height,
-                           width=args.width, seed=args.seed, split=args.split)
+                           width=args.width, seed=args.seed, split=args.split, lidar_beams=args.lidar_beams,
+                           lidar_azimuth_steps=args.lidar_azimuth_steps)
     return world, world.config
 
 
@@ -71,6 +72,10 @@ def add_synthetic_command(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="world seed: same seed, same bytes (default 0)")
     p.add_argument("--split", choices=("train", "val", "test"), default="train",
                    help="splits are disjoint worlds for one seed (default train)")
+    p.add_argument("--lidar-beams", type=int, default=None,
+                   help="LiDAR beams (default: 32 at 448 px high, scaled with the height, at least 4)")
+    p.add_argument("--lidar-azimuth-steps", type=int, default=None,
+                   help="LiDAR firings per turn (default: 1024 at 800 px wide, scaled with the width, at least 64)")
     add_writer_options(p, default_out=lambda a: REPO_ROOT / "shards" / "synthetic" / a.split)
     p.set_defaults(make_source=make_synthetic_source)
 

@@ -101,18 +101,18 @@ def _manifest_text(manifest: dict) -> str:
 
 # ----------------------------------------------------------------------------- the rebuild command
 
-# build_args key -> command-line flag of jobs/build_shards.py, per source.  Keys not listed here
-# must hold their default (checked), or the set cannot be rebuilt from the command line.
+# build_args key -> command-line flag of jobs/build_shards.py, per source.  A set built with a key not
+# listed here cannot be rebuilt from the command line (refused, naming the key).
 _FLAGS = {
     "synthetic": (("scenes", "--scenes"), ("frames_per_scene", "--frames-per-scene"), ("height", "--height"),
-                  ("width", "--width"), ("seed", "--seed"), ("split", "--split")),
+                  ("width", "--width"), ("seed", "--seed"), ("split", "--split"), ("lidar_beams", "--lidar-beams"),
+                  ("lidar_azimuth_steps", "--lidar-azimuth-steps")),
     "nuscenes": (("dataroot", "--dataroot"), ("version", "--version"), ("split", "--split"),
                  ("source_frame", "--source-frame"), ("static_threshold", "--static-threshold"),
                  ("top_aggressive", "--top-aggressive")),
     "ddad": (("dataroot", "--dataroot"), ("dataset_json", "--dataset-json"), ("split", "--split"),
              ("mask_dir", "--mask-dir"), ("static_threshold", "--static-threshold")),
 }
-_FIXED = {"synthetic": {"lidar_beams": 32, "lidar_azimuth_steps": 1024}}  # not on the command line
 _DERIVED = {"nuscenes": {"scenes"}}  # recomputed by the source from the other arguments
 
 
@@ -125,11 +125,8 @@ def rebuild_command(manifest: dict, where: str) -> str:
     if name not in _FLAGS:
         raise ValueError(f"source {name!r} has no command line in jobs/build_shards.py")
     cmd = ["python", "jobs/build_shards.py", name, "--out", str(where)]
-    known = {k for k, _ in _FLAGS[name]} | set(_FIXED.get(name, {})) | _DERIVED.get(name, set())
+    known = {k for k, _ in _FLAGS[name]} | _DERIVED.get(name, set())
     known |= {"image_size", "depth_range", "skip_static", "priors", "scenes"}
-    for k, want in _FIXED.get(name, {}).items():
-        if args.get(k, want) != want:
-            raise ValueError(f"build argument {k}={args[k]!r} has no command-line flag (built through the Python API)")
     unknown = sorted(set(args) - known)
     if unknown:
         raise ValueError(f"build arguments {unknown} have no command-line flag (built through the Python API)")

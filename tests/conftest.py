@@ -1,7 +1,8 @@
 """Shared fixtures.
 
 ``synthetic_shards``: a tiny shard set of the synthetic world, built once per test session
-(2 scenes x 3 frames at 64x96, 2 samples per shard -> 3 shards, 6 samples; seed 0, split train).
+(2 scenes x 3 frames at 64x96, 2 samples per shard -> 3 shards, 6 samples; seed 0, split train;
+the full 32-beam LiDAR).
 ``synthetic_world_small``: the SyntheticWorld it was built from (render() gives the exact ground truth).
 """
 from __future__ import annotations
@@ -13,7 +14,10 @@ import pytest
 from pipeline.sources.synthetic import SyntheticWorld
 from pipeline.writer import write_shards
 
-SMALL_WORLD = dict(scenes=2, frames_per_scene=3, height=64, width=96, seed=0, split="train")
+# The full 32-beam LiDAR (not the default one scaled to the image): dense returns at this small size, so the
+# tests of the schema, writer and loader handle thousands of LiDAR pixels.
+SMALL_WORLD = dict(scenes=2, frames_per_scene=3, height=64, width=96, seed=0, split="train", lidar_beams=32,
+                   lidar_azimuth_steps=1024)
 SMALL_SAMPLES_PER_SHARD = 2
 
 

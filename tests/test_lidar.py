@@ -140,7 +140,9 @@ def _plane_consistent(sparse: np.ndarray, dense: np.ndarray) -> tuple[np.ndarray
 
 @pytest.fixture(scope="module")
 def world_pair():
-    world = SyntheticWorld(scenes=2, frames_per_scene=2, height=96, width=160, seed=3)
+    # the full 32-beam LiDAR on a small image: dense returns, so the geometry check has many points
+    world = SyntheticWorld(scenes=2, frames_per_scene=2, height=96, width=160, seed=3, lidar_beams=32,
+                           lidar_azimuth_steps=1024)
     return world.render(SyntheticSpec(1, 1))
 
 

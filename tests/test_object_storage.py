@@ -102,7 +102,7 @@ def test_builder_uploads_each_shard_before_the_manifest_that_lists_it(s3, local_
 
     bucket, proxy = s3
     url = f"s3://{bucket}/synthetic/train"
-    args = ["--scenes", "1", "--frames-per-scene", "5", "--height", "32", "--width", "64", "--samples-per-shard", "2",
+    args = ["--scenes", "1", "--frames-per-scene", "5", "--height", "64", "--width", "64", "--samples-per-shard", "2",
             "--no-progress"]
     assert build_shards.main(["synthetic", "--out", url, "--workers", "2", *args]) == 0
     puts = proxy.requests("PUT")

@@ -283,3 +283,16 @@ def test_geometry_oracle_adjacent_cameras_agree_on_their_overlap(render):
     E_bad[2] = _pose(yaw_deg=1.0) @ E_bad[2]  # one camera's mount off by 1 degree
     bad, _ = _cross_camera_errors(p, render.depth, E_bad)
     assert bad[1] > 2 * exact[1] and bad[2] > 2 * exact[2], (exact, bad)
+
+
+@pytest.mark.parametrize("h,w", [(64, 96), (96, 160), (448, 800)])
+def test_default_lidar_is_as_sparse_relative_to_the_pixels_at_any_image_size(h, w):
+    """The default LiDAR scales with the image (beams with the height, firings with the width): returns on
+    about 1 % of the pixels at every size, as nuScenes' 32-beam LiDAR at 800x448.  Catches the full
+    32 x 1024 LiDAR on a small image (36 % of a 64x96 image's pixels: dense supervision)."""
+    from pipeline.sources.synthetic import default_lidar
+
+    world = SyntheticWorld(1, 2, h, w, seed=1, split="val")
+    assert (world.lidar_beams, world.lidar_azimuth_steps) == default_lidar(h, w)
+    density = float((world.build(SyntheticSpec(0, 1)).depth[0] > 0).mean())
+    assert 0.006 < density < 0.02, density

@@ -246,7 +246,7 @@ def test_read_manifest_errors_name_file_and_field(tmp_path):
 
 
 def test_build_shards_job(tmp_path, capsys):
-    args = ["--scenes", "1", "--frames-per-scene", "3", "--height", "32", "--width", "64", "--samples-per-shard",
+    args = ["--scenes", "1", "--frames-per-scene", "3", "--height", "64", "--width", "64", "--samples-per-shard",
             "2", "--no-progress"]
     train, val = tmp_path / "train", tmp_path / "val"
     assert build_shards.main(["synthetic", "--out", str(train), *args]) == 0
@@ -314,7 +314,7 @@ def _as_schema_1(d: Path) -> None:
 
 def test_an_older_schema_is_refused_with_the_command_that_rebuilds_it(tmp_path, capsys):
     out = tmp_path / "train"
-    args = ["--scenes", "1", "--frames-per-scene", "3", "--height", "32", "--width", "64", "--seed", "4",
+    args = ["--scenes", "1", "--frames-per-scene", "3", "--height", "64", "--width", "64", "--seed", "4",
             "--samples-per-shard", "2", "--no-progress"]
     assert build_shards.main(["synthetic", "--out", str(out), *args]) == 0
     before = read_manifest(out)
@@ -368,8 +368,12 @@ def test_rebuild_commands_of_real_sources_parse_to_their_build_arguments():
         else:
             assert (a.dataset_json, a.scenes, a.mask_dir, a.priors) == (ba["dataset_json"], ba["scenes"],
                                                                         ba["mask_dir"], False)
-    with pytest.raises(ValueError, match="lidar_beams"):
-        rebuild_command({"source": {"name": "synthetic"}, "build_args": {"lidar_beams": 64}}, "/o")
+    with pytest.raises(ValueError, match="lidar_vertical_fov"):
+        rebuild_command({"source": {"name": "synthetic"}, "build_args": {"lidar_vertical_fov": 30}}, "/o")
+    argv = __import__("shlex").split(rebuild_command(
+        {"source": {"name": "synthetic"}, "build_args": {"lidar_beams": 8, "lidar_azimuth_steps": 128}}, "/o"))
+    a = build_shards.build_parser().parse_args(argv[2:])
+    assert (a.lidar_beams, a.lidar_azimuth_steps) == (8, 128)
 
 
 def _children(pid: int) -> list[int]:

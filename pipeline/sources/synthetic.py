@@ -42,7 +42,7 @@ import numpy as np
 from pipeline import schema
 from pipeline.lidar import project_lidar_to_cameras
 
-GENERATOR_VERSION = "synthetic-world-1"  # bump when rendering changes (recorded in manifests)
+GENERATOR_VERSION = "synthetic-world-2"  # bump when rendering changes (recorded in manifests)
 SPLITS = {"train": 0, "val": 1, "test": 2}
 FRAME_PERIOD_US = 100_000  # 10 Hz
 LIDAR_TIME_OFFSET = 0.25  # frames after the camera exposure
@@ -70,6 +70,20 @@ LIDAR_POSITION = (0.94, 0.0, 1.84)
 LIDAR_YAW_DEG = -90.0
 LIDAR_ELEVATION_DEG = (-30.67, 10.67)
 LIDAR_MAX_RANGE = 100.0
+# The LiDAR's own resolution at the paper's image size: 32 beams, 1024 firings per turn, which leaves returns
+# on about 1 % of an 800x448 image's pixels (as nuScenes' 32-beam LIDAR_TOP does).  A smaller image gets a
+# proportionally coarser LiDAR by default (beams with the height, firings with the width), so its returns
+# stay as sparse relative to the pixels: 32 x 1024 on a 96x64 image would cover 36 % of its pixels (measured)
+# and turn the sparse depth loss into dense supervision, leaving the self-supervised terms nothing to do.
+LIDAR_REFERENCE = {"height": 448, "width": 800, "beams": 32, "azimuth_steps": 1024}
+
+
+def default_lidar(height: int, width: int) -> tuple[int, int]:
+    """(beams, firings per turn) of the synthetic LiDAR for an image of height x width (see LIDAR_REFERENCE)."""
+    r = LIDAR_REFERENCE
+    beams = max(4, round(r["beams"] * height / r["height"]))
+    steps = max(64, round(r["azimuth_steps"] * width / r["width"]))
+    return beams, steps
 
 # Texture octaves: world size of one tile (m) and amplitude.  A tile's features
 # are about 1/32 of its size, so these span ~1.3 m down to ~2 cm.
@@ -424,15 +438,15 @@ class SyntheticWorld:
     height, width     image size in pixels (any)
     seed              world seed; with ``split`` it fixes every byte
     split             "train", "val" or "test": disjoint scene layouts for one seed
-    lidar_beams       LiDAR beams (elevation channels)
-    lidar_azimuth_steps  LiDAR firings per revolution
+    lidar_beams       LiDAR beams (elevation channels); None: scaled to the image (``default_lidar``)
+    lidar_azimuth_steps  LiDAR firings per revolution; None: scaled to the image (``default_lidar``)
     """
 
     name = "synthetic"
     version = GENERATOR_VERSION
 
     def __init__(self, scenes: int, frames_per_scene: int, height: int, width: int, seed: int = 0,
-                 split: str = "train", lidar_beams: int = 32, lidar_azimuth_steps: int = 1024):
+                 split: str = "train", lidar_beams: int | None = None, lidar_azimuth_steps: int | None = None):
         if scenes < 1:
             raise ValueError(f"SyntheticWorld: scenes must be >= 1, got {scenes}")
         if frames_per_scene < 2:
@@ -447,8 +461,9 @@ class SyntheticWorld:
         self.width = int(width)
         self.seed = int(seed)
         self.split = split
-        self.lidar_beams = int(lidar_beams)
-        self.lidar_azimuth_steps = int(lidar_azimuth_steps)
+        beams, steps = default_lidar(self.height, self.width)
+        self.lidar_beams = int(beams if lidar_beams is None else lidar_beams)
+        self.lidar_azimuth_steps = int(steps if lidar_azimuth_steps is None else lidar_azimuth_steps)
         self.E = rig_extrinsics()
         self.K = rig_intrinsics(self.height, self.width)
         self.T_ego_lidar = lidar_extrinsic()
