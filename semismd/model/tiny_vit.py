@@ -6,15 +6,20 @@ official ``mobile_sam.pt`` image-encoder weights load unchanged (``tests/test_ti
 compares keys, shapes and outputs against the reference code).
 
 Differences from the reference, none of which changes the output for given weights:
-* inference only: no stochastic depth (MobileSAM uses drop_path_rate = 0) and no
-  gradient checkpointing; the encoder is frozen in Semi-SMD;
+* no stochastic depth (MobileSAM uses drop_path_rate = 0); the encoder is frozen in Semi-SMD;
+* in eval mode each Conv2d_BN runs as one convolution with the BatchNorm folded in, and the
+  maps are channels-last (faster convolutions; token <-> map reshapes are views);
+* ``grad_checkpointing`` (off by default) recomputes each block in backward when a gradient
+  flows through the encoder (into its input: the semantic loss), instead of keeping its
+  activations (the reference's ``use_checkpoint``, per block);
 * attention runs through ``F.scaled_dot_product_attention`` with the learned relative
   position bias as additive mask (the reference multiplies explicitly);
 * the spatial size is taken from the input instead of being fixed at construction
-  (the reference hard-codes a 64 x 64 output grid, i.e. a 1024-px input).
+  (the reference hard-codes a 64 x 64 output grid, i.e. a 1024-px input), so a
+  non-square input (the content rows of the padded square) runs with the same weights.
 
-Input ``[M, 3, S, S]`` already normalised with SAM's pixel mean/std (see
-``semismd.model.sam``); output ``[M, 256, S/16, S/16]`` (256 x 64 x 64 for S = 1024).
+Input ``[M, 3, Hs, Ws]`` (multiples of 16) already normalised with SAM's pixel mean/std
+(see ``semismd.model.sam``); output ``[M, 256, Hs/16, Ws/16]`` (256 x 64 x 64 for 1024 px).
 """
 from __future__ import annotations
 
@@ -23,6 +28,7 @@ import itertools
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 __all__ = ["TinyViT", "mobilesam_tiny_vit", "MOBILESAM_TINY_VIT_NUM_PARAMS"]
 
@@ -30,8 +36,43 @@ __all__ = ["TinyViT", "mobilesam_tiny_vit", "MOBILESAM_TINY_VIT_NUM_PARAMS"]
 MOBILESAM_TINY_VIT_NUM_PARAMS = 6_065_532
 
 
+def _tokens_to_map(x: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """tokens [M, H*W, C] -> map [M, C, H, W] in channels-last memory (a view of contiguous tokens)."""
+    return x.reshape(x.shape[0], H, W, x.shape[-1]).permute(0, 3, 1, 2)
+
+
+def _map_to_tokens(x: torch.Tensor) -> torch.Tensor:
+    """map [M, C, H, W] -> tokens [M, H*W, C] (a view when the map is channels-last)."""
+    M, C, H, W = x.shape
+    return x.permute(0, 2, 3, 1).reshape(M, H * W, C)
+
+
+def _plain(module: nn.Module, *args):
+    return module(*args)
+
+
+def _checkpointed(module: nn.Module, *args):
+    """Run a block keeping only its input; backward recomputes its activations."""
+    return checkpoint(module, *args, use_reentrant=False)
+
+
 class Conv2d_BN(nn.Sequential):
-    """Conv (no bias) + BatchNorm, keys ``c`` and ``bn`` as in the reference."""
+    """Conv (no bias) + BatchNorm, keys ``c`` and ``bn`` as in the reference.
+
+    In eval mode (always, for the frozen encoder) the BatchNorm is an affine map, folded into
+    the convolution's weight and bias at each call: one op instead of two, and in backward
+    (the semantic loss's gradient into the input) one saved activation instead of two.  The
+    same function up to float rounding (tested against the reference).
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        c, bn = self.c, self.bn
+        if self.training or not bn.track_running_stats:
+            return bn(c(x))
+        scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+        weight = c.weight * scale.view(-1, 1, 1, 1)
+        bias = bn.bias - bn.running_mean * scale
+        return F.conv2d(x, weight, bias, c.stride, c.padding, c.dilation, c.groups)
 
     def __init__(self, a: int, b: int, ks: int = 1, stride: int = 1, pad: int = 0, groups: int = 1,
                  bn_weight_init: float = 1.0):
@@ -99,10 +140,11 @@ class ConvLayer(nn.Module):
         self.blocks = nn.ModuleList([MBConv(dim, conv_expand_ratio) for _ in range(depth)])
         self.downsample = PatchMerging(dim, out_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, run=None) -> torch.Tensor:
+        run = run or _plain
         for blk in self.blocks:
-            x = blk(x)
-        return self.downsample(x)
+            x = run(blk, x)
+        return run(self.downsample, x)
 
 
 class Mlp(nn.Module):
@@ -148,7 +190,9 @@ class Attention(nn.Module):
         qkv = self.qkv(self.norm(x)).view(B, L, self.num_heads, -1)
         q, k, v = qkv.split([self.key_dim, self.key_dim, self.d], dim=3)
         q, k, v = (t.permute(0, 2, 1, 3) for t in (q, k, v))  # [B, heads, L, d]
-        bias = self.attention_biases[:, self.attention_bias_idxs].to(q.dtype)  # [heads, L, L]
+        # [1, heads, L, L]: a 4-D mask (a 3-D one sends SDPA to its unfused math path on CPU, 4-5x
+        # slower), in q's dtype (bf16 under autocast: SDPA's fused kernels need them to match).
+        bias = self.attention_biases[:, self.attention_bias_idxs].to(q.dtype)[None]
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias)  # scale = key_dim^-0.5
         return self.proj(out.transpose(1, 2).reshape(B, L, self.num_heads * self.d))
 
@@ -183,7 +227,7 @@ class TinyViTBlock(nn.Module):
             x = x.view(B, nH, nW, ws, ws, C).transpose(2, 3).reshape(B, pH, pW, C)
             x = x[:, :H, :W].reshape(B, L, C)
         x = res + x
-        x = self.local_conv(x.transpose(1, 2).reshape(B, C, H, W)).view(B, C, L).transpose(1, 2)
+        x = _map_to_tokens(self.local_conv(_tokens_to_map(x, H, W)))
         return x + self.mlp(x)
 
 
@@ -197,12 +241,13 @@ class BasicLayer(nn.Module):
                                      for _ in range(depth)])
         self.downsample = PatchMerging(dim, out_dim) if out_dim is not None else None
 
-    def forward(self, x: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, H: int, W: int, run=None) -> torch.Tensor:
         """tokens [M,H*W,C] -> [M,C',H',W'] if downsampling else [M,C,H,W]."""
+        run = run or _plain
         for blk in self.blocks:
-            x = blk(x, H, W)
-        x = x.transpose(1, 2).reshape(x.shape[0], -1, H, W)
-        return self.downsample(x) if self.downsample is not None else x
+            x = run(blk, x, H, W)
+        x = _tokens_to_map(x, H, W)
+        return run(self.downsample, x) if self.downsample is not None else x
 
 
 class LayerNorm2d(nn.Module):
@@ -227,6 +272,8 @@ class TinyViT(nn.Module):
     ``norm_head`` and ``head`` (ImageNet classifier) exist only so the MobileSAM
     checkpoint loads strictly; the SAM encoder never runs them.
     """
+
+    grad_checkpointing: bool = False
 
     def __init__(self, in_chans: int = 3, num_classes: int = 1000, embed_dims=(64, 128, 160, 320),
                  depths=(2, 2, 6, 2), num_heads=(2, 4, 5, 10), window_sizes=(7, 7, 14, 7),
@@ -256,13 +303,18 @@ class TinyViT(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dim() != 4 or x.shape[1] != 3:
-            raise ValueError(f"TinyViT: expected [M, 3, S, S], got {tuple(x.shape)}")
-        x = self.layers[0](self.patch_embed(x))  # [M, C1, H, W]
+        if x.dim() != 4 or x.shape[1] != 3 or x.shape[-2] % 16 or x.shape[-1] % 16:
+            raise ValueError(f"TinyViT: expected [M, 3, Hs, Ws] with Hs, Ws multiples of 16, got {tuple(x.shape)}")
+        # Checkpoint only when a gradient will flow (frozen weights: only into the input).
+        run = _checkpointed if (self.grad_checkpointing and torch.is_grad_enabled() and x.requires_grad) else _plain
+        # Channels-last throughout: the convolutions (most of stage 0's time) run faster on it,
+        # and tokens [M, HW, C] <-> maps [M, C, H, W] become views instead of copies.
+        x = x.contiguous(memory_format=torch.channels_last)
+        x = self.layers[0](run(self.patch_embed, x), run)  # [M, C1, H, W]
         for layer in self.layers[1:]:
             _, _, H, W = x.shape
-            x = layer(x.flatten(2).transpose(1, 2), H, W)
-        return self.neck(x)
+            x = layer(_map_to_tokens(x), H, W, run)
+        return run(self.neck, x).contiguous()
 
 
 def mobilesam_tiny_vit() -> TinyViT:
