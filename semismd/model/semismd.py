@@ -79,8 +79,25 @@ class ModelConfig:
     """DM switch: depth-decoder features ⊙ STST features in the pose net; off -> the
     pose net sees STST features only and has no alignment convs."""
     sam_encoder: str = "mobilesam"
-    """'mobilesam' (TinyViT-5M, 1024 px, the paper's) or 'tiny' (small random stand-in
-    with the same [M,256,64,64] output, for tests and the CPU demo)."""
+    """'mobilesam' (TinyViT-5M, 1024 px, the paper's: [M,256,64,64]) or 'tiny' (small random
+    stand-in at MobileSAM's proportions, 128 px: [M,256,8,8], for tests and the CPU demo)."""
+    sam_input_size: int | None = None
+    """Side of the SAM input square, px (a multiple of 16; the output grid is size/16).  None:
+    the encoder's own (1024 MobileSAM, 128 stand-in).  Smaller is an OPTION THAT CHANGES THE
+    METHOD (coarser, different features for the adapter and the semantic loss; cost falls
+    with the square of the size): e.g. 512 -> a 32 x 32 grid."""
+    sam_crop_to_content: bool = True
+    """Run the SAM encoder on the image's content rows (plus a margin of its padding) instead
+    of the whole padded square (MobileSAM: 784 of 1024 rows for 448x800 and 384x640); the
+    content cells then differ from the padded square's by about 2e-5 relative (measured with
+    random weights, see semismd.model.sam.MobileSAMEncoder).  False: the padded square, exactly."""
+    sam_grad_checkpoint: bool = True
+    """Recompute the frozen SAM encoder's activations in backward (the semantic loss's gradient
+    through the warped source) instead of keeping them: about one more encoder forward per step
+    for several GiB less memory.  Same values either way."""
+    sam_chunk: int = 4
+    """Images per SAM encoder call (0 = all at once): bounds the transient activation memory
+    of the encoder (and of each block recomputed in backward).  Same values either way."""
     sam_checkpoint: str | None = None
     """Path of MobileSAM's mobile_sam.pt (for 'mobilesam').  None: random weights with a
     warning (timing and shape tests only)."""
@@ -129,6 +146,17 @@ class ModelConfig:
             bad("sam_encoder", f"must be one of {_SAM_ENCODERS}")
         if self.sam_checkpoint is not None and self.sam_encoder != "mobilesam":
             bad("sam_checkpoint", "only the 'mobilesam' encoder loads a checkpoint")
+        if self.sam_input_size is not None:
+            native = 1024 if self.sam_encoder == "mobilesam" else 128
+            v = self.sam_input_size
+            if not isinstance(v, int) or isinstance(v, bool) or v % 16 or not (64 <= v <= native):
+                bad("sam_input_size", f"must be None or a multiple of 16 in [64, {native}] (the "
+                                      f"{self.sam_encoder} encoder's own size is {native})")
+        for name in ("sam_crop_to_content", "sam_grad_checkpoint"):
+            if not isinstance(getattr(self, name), bool):
+                bad(name, "must be a bool")
+        if not isinstance(self.sam_chunk, int) or isinstance(self.sam_chunk, bool) or self.sam_chunk < 0:
+            bad("sam_chunk", "must be an integer >= 0 (0 = all images in one call)")
         for name in ("pose_rotation_scale", "pose_translation_scale"):
             if not (getattr(self, name) > 0):
                 bad(name, "must be > 0")
@@ -167,7 +195,13 @@ class SemiSMD(nn.Module):
         self.sam: SemanticEncoder | None = None
         self.adapter: SemanticAdapter | None = None
         if cfg.use_sam:
-            self.sam = MobileSAMEncoder(cfg.sam_checkpoint) if cfg.sam_encoder == "mobilesam" else TinySemanticEncoder()
+            if cfg.sam_encoder == "mobilesam":
+                self.sam = MobileSAMEncoder(cfg.sam_checkpoint, input_size=cfg.sam_input_size or 1024,
+                                            crop_to_content=cfg.sam_crop_to_content, chunk=cfg.sam_chunk,
+                                            grad_checkpoint=cfg.sam_grad_checkpoint)
+            else:
+                self.sam = TinySemanticEncoder(input_size=cfg.sam_input_size or 128,
+                                               crop_to_content=cfg.sam_crop_to_content, chunk=cfg.sam_chunk)
             self.adapter = SemanticAdapter(chans)
         self.stst: nn.ModuleList | None = None
         if cfg.use_stst:
@@ -184,7 +218,8 @@ class SemiSMD(nn.Module):
                             rotation_scale=cfg.pose_rotation_scale, translation_scale=cfg.pose_translation_scale)
 
     def sam_features(self, images: torch.Tensor) -> torch.Tensor:
-        """images [M,3,H,W] RGB in [0,1] -> frozen semantic features [M,256,64,64].
+        """images [M,3,H,W] RGB in [0,1] -> frozen semantic features [M,256,g,g] (g = 64 for
+        MobileSAM; the content cells top-left, see semismd.model.sam).
 
         Differentiable with respect to ``images`` (the SAM weights are frozen), so the
         semantic loss can push gradients through a warped image into depth and pose.
@@ -212,14 +247,19 @@ class SemiSMD(nn.Module):
         if lo < -1e-3 or hi > 1 + 1e-3:
             raise ValueError(f"SemiSMD: images must be RGB in [0,1], got values in [{lo.item():.3g}, {hi.item():.3g}]")
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> dict:
+    def forward(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, with_pose: bool = True) -> dict:
         """images [B,G,N,3,H,W] in [0,1], K [B,G,N,3,3], E [B,N,4,4] (T_ego_cam) -> dict:
 
         * ``disp``: list of [B,G,N,1,H/2^s,W/2^s] sigmoid disparity (float32): one full-size map
           (s = 0, ``depth_head='paper'``) or s = 0..3 (``'monodepth2'``);
         * ``depth``: same shapes, metric depth in [min_depth, max_depth] metres (float32);
         * ``axisangle``, ``translation``: [B,3] ego motion T_src_tgt (target ego -> source ego);
-        * ``T_src_tgt``: [B,4,4]; ``T_cam``: [B,N,4,4] = inv(E) @ T_src_tgt @ E (float32).
+        * ``T_src_tgt``: [B,4,4]; ``T_cam``: [B,N,4,4] = inv(E) @ T_src_tgt @ E (float32);
+        * ``sam`` (SAM switch): [B,G,N,256,g,g] the frozen semantic features of the inputs,
+          without a graph, which the semantic loss reuses for the target frame.
+
+        ``with_pose=False`` (inference of depth only) skips the pose network: the dict then has
+        only ``disp`` and ``depth`` (and ``sam``), which do not depend on it.
         """
         self._check_inputs(images, K, E)
         cfg = self.cfg
@@ -227,6 +267,7 @@ class SemiSMD(nn.Module):
         M = B * G * N
         flat = images.reshape(M, 3, H, W)
         feats = self.encoder(flat)
+        seg = None
         if self.adapter is not None:
             with torch.no_grad():  # frozen and its input needs no gradient here: keep no activations
                 seg = self.sam(flat)
@@ -243,10 +284,13 @@ class SemiSMD(nn.Module):
             depth = disp_to_depth(d, cfg.min_depth, cfg.max_depth, focal_scale)
             disp_out.append(d.reshape(B, G, N, *d.shape[1:]))
             depth_out.append(depth.reshape(B, G, N, *depth.shape[1:]))
+        extra = {} if seg is None else {"sam": seg.reshape(B, G, N, *seg.shape[1:])}
+        if not with_pose:
+            return {"disp": disp_out, "depth": depth_out, **extra}
         axisangle, translation = self.pose(feats, dec_feats if cfg.use_depth_in_pose else None, E, (H, W))
         with torch.autocast(device_type=images.device.type, enabled=False):
             axisangle, translation = axisangle.float(), translation.float()
             T_src_tgt = pose_vec_to_mat(axisangle, translation)
             T_cam = camera_motion_from_ego(T_src_tgt, E.float())
         return {"disp": disp_out, "depth": depth_out, "axisangle": axisangle, "translation": translation,
-                "T_src_tgt": T_src_tgt, "T_cam": T_cam}
+                "T_src_tgt": T_src_tgt, "T_cam": T_cam, **extra}
