@@ -23,9 +23,11 @@ Readings of the paper taken here
   counts when it is not sky in the target, not ego body, inside the source image, and
   does not land on sky or ego body in the source (the paper masks both images).
 * Semantic loss: at scale 0 only (the paper's L_seg has no sum over scales; SAM is the
-  expensive part).  The same validity mask is applied to the target image and to the
-  warped source before the SAM encoder, so masked areas agree by construction and the
-  loss does not depend on how SAM pads its input.
+  expensive part).  The target's SAM features are the ones the forward computed for the
+  adapter (the unmasked image, as the paper's L_seg has no mask); the warped source has its
+  invalid pixels replaced by the target's, so the two images agree there by construction,
+  and the L1 is averaged over the SAM cells weighted by their valid fraction (the mask is
+  applied to the features).
 
 All photometric, log and normalisation arithmetic runs in float32 with autocast off,
 whatever dtype the model produced (bf16 on GPU).
@@ -50,6 +52,7 @@ __all__ = [
     "normalize_median_mad",
     "reprojection_loss",
     "semantic_loss",
+    "semantic_feature_loss",
     "balance_losses",
     "LossConfig",
     "SemiSMDLoss",
@@ -358,27 +361,106 @@ def reprojection_loss(tgt_image: torch.Tensor, src_image: torch.Tensor, depth_pr
         return total, per_scale
 
 
-def semantic_loss(tgt_image: torch.Tensor, warped_src: torch.Tensor, valid: torch.Tensor,
-                  sam_encoder: Callable[[torch.Tensor], torch.Tensor]) -> torch.Tensor:
+def _check_frozen(sam_encoder) -> None:
+    """Refuse an encoder with trainable parameters: a module, or ``model.sam_features`` (a bound
+    method of the model, whose encoder is ``model.sam``)."""
+    module = sam_encoder
+    if not isinstance(module, torch.nn.Module):
+        owner = getattr(sam_encoder, "__self__", None)
+        module = getattr(owner, "sam", None) if isinstance(owner, torch.nn.Module) else None
+    if isinstance(module, torch.nn.Module) and any(p.requires_grad for p in module.parameters()):
+        raise ValueError("semantic_loss: sam_encoder has trainable parameters; the SAM encoder must be frozen")
+
+
+def _weighted_feature_l1(f_a: torch.Tensor, f_b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """sum_cells w · mean_channels |f_a - f_b| / sum_cells w, fp32; zero (with a graph) when sum w = 0."""
+    with _no_autocast(f_b.device):
+        d = (_fp32(f_a) - _fp32(f_b)).abs().mean(1, keepdim=True)
+        return (d * w).sum() / w.sum().clamp_min(1e-6)
+
+
+def semantic_loss(f_tgt: torch.Tensor | None, warped_src: torch.Tensor, valid: torch.Tensor,
+                  sam_encoder: Callable[[torch.Tensor], torch.Tensor],
+                  tgt_image: torch.Tensor) -> torch.Tensor:
     """L1 between frozen SAM features of the target and of the warped source (paper's L_seg).
 
     Args:
-        tgt_image, warped_src: [M,3,H,W] in [0, 1]; valid [M,1,H,W] (detached mask).
-        sam_encoder: images [M,3,H,W] -> features [M,C,h,w]; frozen (no trainable parameters).
-    Both images are multiplied by the same mask first.  The target's features are computed
-    without a graph; the warped source's with one, so the gradient reaches the warp (depth,
-    pose) through the encoder's activations but never updates the encoder.
+        f_tgt: [M,C,g,g] frozen SAM features of the target image (the model's forward computed
+            them for the adapter: ``outputs["sam"]``), or None to compute them here (no graph).
+        warped_src: [M,3,h,w] the source warped into the target, in [0, 1]; valid [M,1,h,w]
+            (detached) where it is meaningful (:func:`reprojection_loss`).
+        sam_encoder: images [M,3,h,w] -> [M,C,g,g] in SAM's padded-square layout
+            (``model.sam_features``); frozen (no trainable parameters).
+        tgt_image: [M,3,H,W] the target, in [0, 1].
+    Returns:
+        scalar fp32: the mean over channels of |f_tgt - f_src|, averaged over the SAM cells
+        weighted by the fraction of each cell that is valid (:func:`semismd.model.sam.sam_cell_fraction`),
+        where f_src = SAM(warped source with its invalid pixels replaced by the target's).
+
+    Where the warp is not valid the two images are the same by construction (the target's
+    pixels), so their features agree there up to context and those cells carry no weight; the
+    target is the unmasked image the adapter saw, so its features are computed once per step.
+    The warped source's features are computed with a graph: the gradient reaches the warp
+    (depth, pose) through the encoder's activations but never updates the encoder.
+    (Before issue 14 both images were multiplied by the mask and the encoder ran on both, and
+    the mean ran over all g x g cells, padding included; tests/test_losses.py compares the two.)
     """
-    if isinstance(sam_encoder, torch.nn.Module) and any(p.requires_grad for p in sam_encoder.parameters()):
-        raise ValueError("semantic_loss: sam_encoder has trainable parameters; the SAM encoder must be frozen")
-    m = valid.detach()
-    with torch.no_grad():
-        f_tgt = sam_encoder(tgt_image * m)
-    f_src = sam_encoder(warped_src * m)
-    if f_tgt.shape != f_src.shape:
-        raise ValueError(f"semantic_loss: encoder gave {tuple(f_tgt.shape)} vs {tuple(f_src.shape)}")
-    with _no_autocast(f_src.device):
-        return (_fp32(f_tgt) - _fp32(f_src)).abs().mean()
+    from semismd.model.sam import sam_cell_fraction
+
+    _check_frozen(sam_encoder)
+    m = (valid.detach() > 0.5).to(warped_src.dtype)
+    tgt = reduce_to(_fp32(tgt_image), tuple(warped_src.shape[-2:]), "area").to(warped_src.dtype)
+    src = warped_src * m + tgt.detach() * (1.0 - m)
+    if f_tgt is None:
+        with torch.no_grad():
+            f_tgt = sam_encoder(_fp32(tgt_image))
+    f_src = sam_encoder(src)
+    if f_tgt.shape != f_src.shape or f_src.shape[-1] != f_src.shape[-2]:
+        raise ValueError(f"semantic_loss: target features {tuple(f_tgt.shape)} vs warped-source features "
+                         f"{tuple(f_src.shape)} (both [M,C,g,g])")
+    w = sam_cell_fraction(m, f_src.shape[-1])
+    return _weighted_feature_l1(f_tgt.detach(), f_src, w)
+
+
+def semantic_feature_loss(f_tgt: torch.Tensor, f_src: torch.Tensor, tgt_depth: torch.Tensor, K_tgt: torch.Tensor,
+                          K_src: torch.Tensor, T_src_tgt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """OPTION (changes the method): L1 between the target's SAM features and the source's SAM
+    features warped into the target on the SAM grid; no SAM run, no backward through it.
+
+    Args:
+        f_tgt, f_src: [M,C,g,g] frozen SAM features of the target and the source images (the
+            forward's ``outputs["sam"]``), content cells top-left.
+        tgt_depth: [M,1,H,W] target depth, metres; K_tgt, K_src [M,3,3] at (H, W);
+        T_src_tgt [M,4,4] target camera -> source camera; valid [M,1,H,W] (detached) the pixels
+            where the image warp is meaningful.
+    Returns:
+        scalar fp32.  Each content cell of the target is warped with its mean inverse depth
+        (:func:`semismd.model.sam.sam_cell_pool`) and the intrinsics of the grid
+        (:func:`semismd.model.sam.sam_cell_intrinsics`); the source features are sampled there
+        bilinearly; cells are weighted by their valid fraction and by landing inside the
+        source grid.  The gradient reaches depth and pose through the sampling positions.
+    """
+    from semismd.model.sam import sam_cell_fraction, sam_cell_intrinsics, sam_cell_pool, sam_content_grid
+
+    if f_tgt.shape != f_src.shape or f_tgt.dim() != 4 or f_tgt.shape[-1] != f_tgt.shape[-2]:
+        raise ValueError(f"semantic_feature_loss: features must be equal [M,C,g,g], got {tuple(f_tgt.shape)} "
+                         f"and {tuple(f_src.shape)}")
+    g = f_tgt.shape[-1]
+    H, W = tgt_depth.shape[-2:]
+    hg, wg = sam_content_grid(H, W, g)
+    with _no_autocast(tgt_depth.device):
+        inv = 1.0 / _fp32(tgt_depth).clamp_min(1e-6)
+        cover = sam_cell_pool(torch.ones_like(inv), g)[..., :hg, :wg]
+        depth_c = cover / sam_cell_pool(inv, g)[..., :hg, :wg].clamp_min(1e-9)  # 1 / mean inverse depth
+        Kt = sam_cell_intrinsics(_fp32(K_tgt), H, W, g)
+        Ks = sam_cell_intrinsics(_fp32(K_src), H, W, g)
+        src_c = _fp32(f_src.detach())[..., :hg, :wg]
+        warped, in_view = inverse_warp(src_c, depth_c, Kt, Ks, _fp32(T_src_tgt))
+        w = sam_cell_fraction((valid.detach() > 0.5).float(), g)[..., :hg, :wg] * in_view
+        return _weighted_feature_l1(f_tgt.detach()[..., :hg, :wg], warped, w)
+
+
+SEMANTIC_SOURCES = ("image", "features")
 
 
 def balance_losses(losses: Mapping[str, torch.Tensor], weights: Mapping[str, float], anchor: str = "depth",
@@ -435,6 +517,19 @@ class LossConfig:
     num_scales: int = 4                # pyramid levels k = 0..K (paper: K = 3) or Monodepth2 heads used
     curvature_steps: int = 3           # T in the paper
     semantic_scales: int = 1           # scales warped for the semantic loss (paper: scale 0)
+    semantic_source: str = "image"
+    """What the semantic loss compares with the target's SAM features. 'image' (the paper):
+    SAM features of the warped source image, the gradient passing back through the frozen
+    encoder.  'features': an OPTION THAT CHANGES THE METHOD: the source frame's own SAM
+    features (computed by the forward anyway) warped into the target on the SAM grid
+    (:func:`semantic_feature_loss`); no SAM run and no backward through it in the loss, but a
+    gradient only through where the coarse grid is sampled (12.5 px cells at 800 px)."""
+    semantic_every: int = 1
+    """Compute the semantic loss on every k-th training step only (step % k == 0; the loss
+    needs ``step=``).  1: every step (the paper).  k > 1 is an OPTION THAT CHANGES THE METHOD:
+    the SAM cost of the loss falls by k, and so does the semantic term's average weight
+    (multiply ``weight_semantic`` by k to keep the average; the balancing normalises each
+    step's term by its own magnitude)."""
 
     def __post_init__(self):
         for f in fields(self):
@@ -453,6 +548,10 @@ class LossConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < lo:
                 raise ValueError(f"LossConfig.{name} must be an int >= {lo}, got {v!r}")
+        if self.semantic_source not in SEMANTIC_SOURCES:
+            raise ValueError(f"LossConfig.semantic_source must be one of {SEMANTIC_SOURCES}, got {self.semantic_source!r}")
+        if not isinstance(self.semantic_every, int) or isinstance(self.semantic_every, bool) or self.semantic_every < 1:
+            raise ValueError(f"LossConfig.semantic_every must be an int >= 1, got {self.semantic_every!r}")
         if self.semantic_scales > self.num_scales:
             raise ValueError(f"LossConfig.semantic_scales ({self.semantic_scales}) > num_scales ({self.num_scales})")
         if not any(self.enabled().values()):
@@ -473,7 +572,7 @@ _REQUIRED_BATCH = ("images", "K")
 class SemiSMDLoss:
     """The Semi-SMD training loss on the batch and model-output dicts of docs/ARCHITECTURE.md.
 
-    ``loss_fn(outputs, batch, sam_encoder=None) -> (total, terms)``:
+    ``loss_fn(outputs, batch, sam_encoder=None, step=None) -> (total, terms)``:
 
     * ``outputs["depth"]``: list of tensors [B,G,N,1,h_s,w_s] metres: one full-size map (the
       paper's form: every loss is computed on its pyramid of ``num_scales`` levels, see
@@ -482,7 +581,12 @@ class SemiSMDLoss:
       ``outputs["T_cam"]`` [B,N,4,4] target camera -> source camera (f0 -> f1).
     * ``batch``: images [B,G,N,3,H,W], K [B,G,N,3,3], depth/prior/sky [B,G,N,1,H,W],
       occ [B,N,1,H,W], has_depth/has_prior/has_sky/has_occ [B] bool, depth_range [B,2].
-    * ``sam_encoder``: images [M,3,H,W] -> frozen features; required when the semantic loss is on.
+    * ``outputs["sam"]`` (optional) [B,G,N,C,g,g]: the frozen SAM features the forward computed
+      for the adapter; the semantic loss reuses the target frame's (and, with
+      ``semantic_source='features'``, the source frame's) instead of running SAM again.
+    * ``sam_encoder``: images [M,3,H,W] -> frozen features (``model.sam_features``); required when
+      the semantic loss runs SAM (``semantic_source='image'``, or no ``outputs["sam"]``).
+    * ``step``: the training step; required when ``semantic_every`` > 1.
 
     Sparse depth and curvature cover both frames of every sample that has the input;
     reprojection and semantic warp f1 into f0.  ``terms`` (all tensors detached):
@@ -490,7 +594,8 @@ class SemiSMDLoss:
     the multiplier applied (after balancing), ``terms["total"]``, ``terms["skipped"]``
     the losses switched on but not computed because no sample had the input
     (``"depth"``: no LiDAR pixel in range; ``"curvature"``: no prior), ``terms["disabled"]``
-    the losses switched off, ``terms["anchor"]`` the |L_d| used for balancing (1 if absent).
+    the losses switched off, ``terms["not_this_step"]`` those left out of this step by
+    ``semantic_every``, ``terms["anchor"]`` the |L_d| used for balancing (1 if absent).
     If every loss is skipped the total is a zero that still depends on the prediction,
     so ``backward()`` works (and DDP sees every output used).
     """
@@ -498,7 +603,7 @@ class SemiSMDLoss:
     def __init__(self, cfg: LossConfig | None = None):
         self.cfg = cfg if cfg is not None else LossConfig()
 
-    def __call__(self, outputs: Mapping, batch: Mapping, sam_encoder=None):
+    def __call__(self, outputs: Mapping, batch: Mapping, sam_encoder=None, step: int | None = None):
         cfg = self.cfg
         for k in _REQUIRED_BATCH:
             if k not in batch:
@@ -591,12 +696,25 @@ class SemiSMDLoss:
                     batch["prior"][sel].reshape(Mb, 1, H, W),
                     usable[sel].reshape(Mb, 1, H, W), steps=cfg.curvature_steps, mode=mode)
 
-        if enabled["reprojection"] or enabled["semantic"]:
+        semantic_now = enabled["semantic"]
+        later: list[str] = []
+        if semantic_now and cfg.semantic_every > 1:
+            if step is None:
+                raise ValueError(f"SemiSMDLoss: loss.semantic_every={cfg.semantic_every} needs the training step: "
+                                 f"call loss_fn(outputs, batch, sam_encoder, step=step)")
+            if step % cfg.semantic_every:
+                semantic_now = False
+                later.append("semantic")
+        if enabled["reprojection"] or semantic_now:
             if "T_cam" not in outputs:
                 raise KeyError("SemiSMDLoss: photometric losses on but outputs have no 'T_cam'")
-            if enabled["semantic"] and sam_encoder is None:
+            sam_out = outputs.get("sam")  # [B,G,N,C,g,g] frozen features the forward computed
+            if semantic_now and sam_encoder is None and (cfg.semantic_source == "image" or sam_out is None):
                 raise ValueError("SemiSMDLoss: semantic loss is on but no sam_encoder was given "
                                  "(pass model.sam_features, or set use_semantic=False)")
+            if sam_out is not None and (sam_out.dim() != 6 or tuple(sam_out.shape[:3]) != (B, G, N)):
+                raise ValueError(f"SemiSMDLoss: outputs['sam'] must be [B={B},G={G},N={N},C,g,g], "
+                                 f"got {tuple(sam_out.shape)}")
             M = B * N
             K = batch["K"]
             tgt = images[:, 0].reshape(M, 3, H, W)
@@ -610,11 +728,23 @@ class SemiSMDLoss:
                 l1_weight=cfg.l1_weight, mode=mode)
             if enabled["reprojection"]:
                 losses["reprojection"] = rep
-            if enabled["semantic"]:
+            if semantic_now:
+                feats = None if sam_out is None else [sam_out[:, g_].reshape(M, *sam_out.shape[3:]) for g_ in (0, 1)]
                 sem = tgt.new_zeros((), dtype=torch.float32)
-                for s in range(cfg.semantic_scales):
-                    sem = sem + semantic_loss(_fp32(tgt), per_scale[s]["warped"], per_scale[s]["valid"],
-                                              sam_encoder)
+                if cfg.semantic_source == "image":
+                    for s in range(cfg.semantic_scales):
+                        sem = sem + semantic_loss(None if feats is None else feats[0], per_scale[s]["warped"],
+                                                  per_scale[s]["valid"], sam_encoder, tgt)
+                else:
+                    if feats is None:
+                        with torch.no_grad():
+                            feats = [sam_encoder(_fp32(tgt)), sam_encoder(_fp32(src))]
+                    for s in range(cfg.semantic_scales):
+                        d = tgt_preds[s] if mode == "pyramid" else _upsample(_fp32(tgt_preds[s]), (H, W))
+                        f = H // d.shape[-2]
+                        sem = sem + semantic_feature_loss(
+                            feats[0], feats[1], d, scale_intrinsics(_fp32(K[:, 0].reshape(M, 3, 3)), f),
+                            scale_intrinsics(_fp32(K[:, 1].reshape(M, 3, 3)), f), T, per_scale[s]["valid"])
                 losses["semantic"] = sem
 
         weights = cfg.weights()
@@ -635,4 +765,5 @@ class SemiSMDLoss:
         terms["anchor"] = anchor
         terms["skipped"] = skipped
         terms["disabled"] = [k for k, on in enabled.items() if not on]
+        terms["not_this_step"] = later
         return total, terms

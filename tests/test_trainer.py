@@ -172,8 +172,8 @@ def _patched_loss(monkeypatch, bad_steps=None, raise_at=None, exc=None):
     real = tr.SemiSMDLoss.__call__
     calls = {"n": 0}
 
-    def fake(self, outputs, batch, sam_encoder=None):
-        total, terms = real(self, outputs, batch, sam_encoder)
+    def fake(self, outputs, batch, sam_encoder=None, **kw):
+        total, terms = real(self, outputs, batch, sam_encoder, **kw)
         i = calls["n"]
         calls["n"] += 1
         if raise_at is not None and i == raise_at:

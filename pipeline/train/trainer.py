@@ -517,7 +517,7 @@ def _loop(cfg, acc, model, core, optimizer, loss_fn, sam, train_loader, val_load
                 with acc.accumulate(model):
                     outputs = model(batch["images"], batch["K"], batch["E"])
                     with acc.autocast():
-                        total, terms = loss_fn(outputs, batch, sam)
+                        total, terms = loss_fn(outputs, batch, sam, step=step)
                     # [non-finite flag, loss]: one all-reduce; every rank takes the same decision
                     probe = torch.stack([(~torch.isfinite(total.detach())).double(),
                                          torch.nan_to_num(total.detach().double(), nan=0.0, posinf=0.0, neginf=0.0)])
