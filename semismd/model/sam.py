@@ -240,7 +240,7 @@ class MobileSAMEncoder(SemanticEncoder):
     crop_margin = MOBILESAM_CROP_MARGIN
 
     def __init__(self, checkpoint: str | os.PathLike | None, input_size: int = 1024, crop_to_content: bool = True,
-                 chunk: int = 4, grad_checkpoint: bool = True):
+                 chunk: int = 2, grad_checkpoint: bool = True):
         super().__init__(input_size=input_size, crop_to_content=crop_to_content, chunk=chunk)
         self.encoder = mobilesam_tiny_vit()
         self.encoder.grad_checkpointing = grad_checkpoint

@@ -95,7 +95,7 @@ class ModelConfig:
     """Recompute the frozen SAM encoder's activations in backward (the semantic loss's gradient
     through the warped source) instead of keeping them: about one more encoder forward per step
     for several GiB less memory.  Same values either way."""
-    sam_chunk: int = 4
+    sam_chunk: int = 2
     """Images per SAM encoder call (0 = all at once): bounds the transient activation memory
     of the encoder (and of each block recomputed in backward).  Same values either way."""
     sam_checkpoint: str | None = None
