@@ -1,5 +1,6 @@
 """semismd.losses against closed forms, scipy, kornia and exact synthetic geometry."""
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -353,3 +354,181 @@ def test_loss_config_validation():
         L.LossConfig(num_scales=0)
     with pytest.raises(ValueError, match="use_depth"):
         L.LossConfig(use_depth="yes")
+
+
+# ------------------------------------------------------------------- semantic loss (issue 14)
+class _Counting:
+    """A frozen SAM stand-in that counts the images it encodes."""
+
+    def __init__(self, enc):
+        self.enc, self.images = enc, 0
+
+    def __call__(self, x):
+        self.images += x.shape[0]
+        return self.enc(x)
+
+
+def _sam_outputs(enc, batch, dense, T_cam):
+    B, G, N, _, H, W = batch["images"].shape
+    out = _outputs(dense, T_cam, scales=1)  # the paper's one full-size map
+    with torch.no_grad():  # as SemiSMD.forward computes them for the adapter
+        f = enc(batch["images"].reshape(B * G * N, 3, H, W))
+    out["sam"] = f.reshape(B, G, N, *f.shape[1:])
+    return out
+
+
+_ONLY_SEMANTIC = dict(use_depth=False, use_curvature=False, use_reprojection=False)
+
+
+def test_semantic_loss_reuses_the_forward_target_features():
+    """With outputs['sam'] the encoder runs once per camera (the warped source), not twice, and
+    gives the value of computing the target's features itself; they must be frame 0's."""
+    from semismd.model.sam import TinySemanticEncoder
+
+    batch, dense, _, T_cam = _synthetic_batch(B=1)
+    enc = TinySemanticEncoder()
+    out = _sam_outputs(enc, batch, dense * 1.1, T_cam)
+    loss_fn = L.SemiSMDLoss(L.LossConfig(**_ONLY_SEMANTIC, balance=False))
+    reuse = _Counting(enc)
+    _, t_reuse = loss_fn(out, batch, reuse)
+    fresh = _Counting(enc)
+    _, t_fresh = loss_fn({k: v for k, v in out.items() if k != "sam"}, batch, fresh)
+    assert reuse.images == 6 and fresh.images == 12
+    assert float(t_reuse["semantic"]) > 0
+    assert float(t_reuse["semantic"]) == pytest.approx(float(t_fresh["semantic"]), rel=1e-5)
+    swapped = dict(out, sam=out["sam"][:, [1, 0]])  # the source frame's features in place of the target's
+    _, t_swapped = loss_fn(swapped, batch, enc)
+    assert abs(float(t_swapped["semantic"]) - float(t_reuse["semantic"])) > 0.05 * float(t_reuse["semantic"])
+    with pytest.raises(ValueError, match=r"outputs\['sam'\]"):
+        loss_fn(dict(out, sam=out["sam"][:, 0]), batch, enc)
+
+
+def test_semantic_loss_mask_is_applied_to_the_features():
+    """The stand-in has no context across cells, so: an invalid region whose warped pixels are
+    wrong does not count (they are replaced by the target's, also inside partly valid cells),
+    and the L1 is a mean over the valid cells only (the left half invalid doubles it)."""
+    from semismd.model.sam import TinySemanticEncoder
+
+    enc = TinySemanticEncoder()
+    g = torch.Generator().manual_seed(0)
+    H, W = 48, 96  # resized 64 x 128 px: 4 x 8 content cells of 12 x 12 image px
+    tgt = torch.rand(1, 3, H, W, generator=g)
+    with torch.no_grad():
+        f_tgt = enc(tgt)
+    valid = torch.ones(1, 1, H, W)
+    warped = tgt.clone()
+    warped[..., :18, :30] = torch.rand(1, 3, 18, 30, generator=g)  # 1.5 x 2.5 cells of wrong pixels
+    bad = valid.clone()
+    bad[..., :18, :30] = 0
+    assert float(L.semantic_loss(f_tgt, warped, valid, enc, tgt)) > 0.01
+    assert float(L.semantic_loss(f_tgt, warped, bad, enc, tgt)) == 0.0
+    # wrong pixels in the right half only; the left half (4 of the 8 cell columns) invalid
+    warped = tgt.clone()
+    warped[..., :, 72:] = torch.rand(1, 3, H, 24, generator=g)
+    half = valid.clone()
+    half[..., :, :48] = 0
+    full_mean = float(L.semantic_loss(f_tgt, warped, valid, enc, tgt))
+    half_mean = float(L.semantic_loss(f_tgt, warped, half, enc, tgt))
+    assert half_mean == pytest.approx(2.0 * full_mean, rel=1e-3)
+
+
+def test_semantic_loss_is_smallest_at_the_true_pose_of_the_synthetic_world():
+    """The synthetic world's exact depth and ego motion: perturbing the motion by 0.3 m or 1 degree
+    of yaw raises the semantic loss well above its value at the truth."""
+    from semismd.model.sam import TinySemanticEncoder
+
+    batch, dense, T_src_tgt, T_cam = _synthetic_batch(B=1, H=96, W=160)
+    enc = TinySemanticEncoder(input_size=256)  # 16 x 16 grid: cells of 10 image px
+    loss_fn = L.SemiSMDLoss(L.LossConfig(**_ONLY_SEMANTIC, balance=False))
+    out = _sam_outputs(enc, batch, dense, T_cam)
+    exact = float(loss_fn(out, batch, enc)[1]["semantic"])
+    for daa, dt in (([0, 0, 0], [0.3, 0, 0]), ([0, 0, math.radians(1.0)], [0, 0, 0])):
+        P = geo.pose_vec_to_mat(torch.tensor([daa]), torch.tensor([dt])) @ T_src_tgt
+        Tb = geo.camera_motion_from_ego(P, batch["E"])
+        bad = float(loss_fn(dict(out, T_cam=Tb), batch, enc)[1]["semantic"])
+        assert bad > 2.0 * exact, (daa, dt, bad, exact)  # measured 2.7x and 2.3x
+
+
+def test_semantic_feature_warp_on_the_sam_grid_closed_form():
+    """A fronto-parallel plane at 10 m seen after a sideways move: every pixel shifts by
+    fx·tx/Z.  For a shift of exactly two SAM cells (24 image px at 96 px wide) the stand-in's
+    source features are its target features moved by two cells, so warping them on the grid
+    (cell intrinsics, cell depth) must give the target's exactly where they land inside; a
+    tenth of a cell off, or the opposite direction, must not."""
+    from semismd.model.sam import TinySemanticEncoder
+
+    enc = TinySemanticEncoder()  # 128 px: 96 px wide -> 8 cells of 12 image px
+    g = torch.Generator().manual_seed(0)
+    H, W, Z, fx = 48, 96, 10.0, 100.0
+    tgt = torch.rand(1, 3, H, W, generator=g)
+    src = torch.rand(1, 3, H, W, generator=g)
+    src[..., :, : W - 24] = tgt[..., :, 24:]  # target column u is source column u - 24
+    with torch.no_grad():
+        f_t, f_s = enc(tgt), enc(src)
+    K = torch.tensor([[[fx, 0.0, (W - 1) / 2], [0.0, fx, (H - 1) / 2], [0.0, 0.0, 1.0]]])
+    depth = torch.full((1, 1, H, W), Z)
+    valid = torch.ones(1, 1, H, W)
+    valid[..., 78:] = 0  # clear of the last cell column (the target's resize reads past its border there)
+
+    def loss(shift_px):
+        T = torch.eye(4)[None].clone()
+        T[0, 0, 3] = -shift_px * Z / fx  # u_src = u_tgt + fx·tx/Z
+        return float(L.semantic_feature_loss(f_t, f_s, depth, K, K, T, valid))
+
+    assert loss(24.0) < 1e-5
+    assert loss(24.0 + 1.2) > 0.05 and loss(-24.0) > 0.05 and loss(0.0) > 0.05
+
+
+def test_semantic_feature_option_runs_no_encoder_and_reaches_depth_and_pose():
+    from semismd.model.sam import TinySemanticEncoder
+
+    batch, dense, _, T_cam = _synthetic_batch(B=1)
+    out = _sam_outputs(TinySemanticEncoder(), batch, dense * 1.1, T_cam)
+    out["depth"][0].requires_grad_(True)
+    aa = torch.zeros(1, 6, 3, requires_grad=True)
+    out["T_cam"] = geo.pose_vec_to_mat(aa, torch.zeros(1, 6, 3)) @ T_cam
+
+    def refuse(_):
+        raise AssertionError("the features option must not run the SAM encoder")
+
+    loss_fn = L.SemiSMDLoss(L.LossConfig(**_ONLY_SEMANTIC, semantic_source="features"))
+    total, terms = loss_fn(out, batch, refuse)
+    total.backward()
+    assert float(terms["semantic"]) > 0
+    assert out["depth"][0].grad.abs().sum() > 0 and aa.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="sam_encoder"):  # no features to reuse and no encoder
+        loss_fn({k: v for k, v in out.items() if k != "sam"}, batch)
+
+
+def test_semantic_loss_every_k_steps():
+    from semismd.model.sam import TinySemanticEncoder
+
+    batch, dense, _, T_cam = _synthetic_batch(B=1)
+    enc = TinySemanticEncoder()
+    out = _sam_outputs(enc, batch, dense * 1.1, T_cam)
+    loss_fn = L.SemiSMDLoss(L.LossConfig(use_curvature=False, semantic_every=3))
+    present = []
+    for step in range(7):
+        _, terms = loss_fn(out, batch, enc, step=step)
+        present.append("semantic" in terms)
+        assert terms["not_this_step"] == ([] if present[-1] else ["semantic"])
+        assert "reprojection" in terms and "depth" in terms
+    assert present == [True, False, False, True, False, False, True]
+    with pytest.raises(ValueError, match="semantic_every=3 needs the training step"):
+        loss_fn(out, batch, enc)
+
+
+def test_semantic_options_are_validated_and_reach_the_training_config():
+    from pipeline.train.config import ConfigError, load_config
+
+    with pytest.raises(ValueError, match="semantic_source"):
+        L.LossConfig(semantic_source="warped")
+    for k in (0, 1.5, True):
+        with pytest.raises(ValueError, match="semantic_every"):
+            L.LossConfig(semantic_every=k)
+    recipe = Path(__file__).resolve().parents[1] / "jobs" / "configs" / "synthetic.yaml"
+    cfg = load_config(recipe, ["--set", "loss.semantic_source=features", "--set", "loss.semantic_every=4",
+                               "--set", "model.sam_input_size=64"])
+    assert (cfg.loss.semantic_source, cfg.loss.semantic_every, cfg.model.sam_input_size) == ("features", 4, 64)
+    with pytest.raises(ConfigError, match="semantic_source"):
+        load_config(recipe, ["--set", "loss.semantic_source=nope"])

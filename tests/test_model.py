@@ -112,7 +112,9 @@ def test_bad_inputs_are_refused():
 @pytest.mark.parametrize("field,value", [("min_depth", 0.0), ("max_depth", 0.05), ("num_layers", 4),
                                          ("stst_heads", 3), ("sam_encoder", "vit_h"), ("focal_ref", -1.0),
                                          ("pose_translation_scale", 0.0), ("pose_rotation_scale", -1.0),
-                                         ("num_frames", 3), ("use_sam", 1), ("depth_head", "dpt")])
+                                         ("num_frames", 3), ("use_sam", 1), ("depth_head", "dpt"),
+                                         ("sam_input_size", 1000), ("sam_input_size", 2048), ("sam_input_size", 48),
+                                         ("sam_chunk", -1), ("sam_crop_to_content", 1), ("sam_grad_checkpoint", "yes")])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"ModelConfig\\..*{field}"):
         ModelConfig(**{field: value})
@@ -455,34 +457,6 @@ def test_adapter_uses_only_the_sam_cells_covering_the_image():
         assert (a - b).abs().max() > 1e-3
 
 
-# --------------------------------------------------------------------------- benchmark job
-
-def test_benchmark_quick_smoke(tmp_path, capsys):
-    """Runs the benchmark job's --quick path in-process; checks the report, not the timings."""
-    import importlib.util
-    import json
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "jobs" / "benchmark_model.py"
-    spec = importlib.util.spec_from_file_location("benchmark_model", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    torch.set_num_threads(1)
-    out = tmp_path / "bench.json"
-    bench.main(["--quick", "--devices", "cpu", "--json", str(out)])
-    report = json.loads(out.read_text())
-    assert "fwd+bwd ms" in capsys.readouterr().out
-    (r,) = report["results"]
-    assert (r["device"], r["height"], r["width"], r["sam"]) == ("cpu", 64, 96, "tiny")
-    for key in ("forward_ms", "forward_backward_ms", "infer_ms_per_sample", "train_peak_rss_increase_mib"):
-        assert r[key] > 0 and math.isfinite(r[key])
-    model = SemiSMD(ModelConfig(sam_encoder="tiny"))
-    p = report["params"]["cpu"]
-    assert p["total"] == count(model) and p["frozen"] == count(model, "sam")
-    assert p["trainable"] + p["frozen"] == p["total"] and sum(p["by_module"].values()) == p["total"]
-    assert not list(tmp_path.glob(".tmp-*"))  # atomic write left no temp file
-
-
 def test_bf16_autocast_keeps_depth_and_pose_in_fp32():
     torch.manual_seed(0)
     model = SemiSMD(ModelConfig(**SMALL, num_cameras=2))
@@ -524,3 +498,96 @@ def test_untrained_decoder_predicts_init_depth():
             torch.testing.assert_close(d, torch.full_like(d, init), rtol=1e-4, atol=0)
     with pytest.raises(ValueError, match="init_depth"):
         ModelConfig(min_depth=0.1, max_depth=80.0, init_depth=80.0)
+
+
+# --------------------------------------------------------------------------- SAM cost (issue 14)
+
+def test_sam_grid_geometry_against_the_encoders_own_resize():
+    """Where each SAM cell lies in the image, measured through the encoders' resize itself: a
+    ramp image u (or v) resized and averaged over each cell gives the image coordinate of the
+    cell's centre, which sam_cell_intrinsics must map to the cell's index; a mask's cell
+    fraction is the fraction of the cell's 16 x 16 px it covers."""
+    from semismd.model.sam import sam_cell_fraction, sam_cell_intrinsics, sam_cell_pool
+
+    for (Hh, Ww, g) in ((448, 800, 64), (384, 640, 64), (64, 96, 8), (800, 448, 32)):
+        vv, uu = torch.meshgrid(torch.arange(Hh, dtype=torch.float64), torch.arange(Ww, dtype=torch.float64),
+                                indexing="ij")
+        ones = torch.ones(1, 1, Hh, Ww, dtype=torch.float64)
+        cover = sam_cell_pool(ones, g)
+        hg, wg = sam_content_grid(Hh, Ww, g)
+        full = cover[0, 0, : hg - 1, : wg - 1]  # cells wholly inside the image
+        assert torch.allclose(full, torch.ones_like(full)) and (cover[0, 0, hg:] == 0).all()
+        cu = (sam_cell_pool(uu[None, None], g) / cover.clamp_min(1e-9))[0, 0, : hg - 1, : wg - 1]
+        cv = (sam_cell_pool(vv[None, None], g) / cover.clamp_min(1e-9))[0, 0, : hg - 1, : wg - 1]
+        K = torch.tensor([[0.8 * Ww, 0.0, Ww / 2 - 3.0], [0.0, 0.7 * Ww, Hh / 2 + 5.0], [0.0, 0.0, 1.0]],
+                         dtype=torch.float64)
+        Kc = sam_cell_intrinsics(K, Hh, Ww, g)
+        rays = torch.linalg.solve(K, torch.stack([cu.flatten(), cv.flatten(), torch.ones(cu.numel(),
+                                                                                          dtype=torch.float64)]))
+        cells = Kc @ rays
+        jj, ii = torch.meshgrid(torch.arange(hg - 1.0), torch.arange(wg - 1.0), indexing="ij")
+        torch.testing.assert_close(cells[0].reshape(hg - 1, wg - 1), ii.double(), atol=2e-3, rtol=0)
+        torch.testing.assert_close(cells[1].reshape(hg - 1, wg - 1), jj.double(), atol=2e-3, rtol=0)
+    # the left third of a 48 x 96 image (resized 64 x 128: 16-px cells of 12 image px)
+    m = torch.zeros(1, 1, 48, 96)
+    m[..., :, :36] = 1  # exactly 3 cells wide
+    frac = sam_cell_fraction(m, 8)[0, 0]
+    assert torch.allclose(frac[:4, :2], torch.ones(4, 2)) and (frac[:4, 4:] == 0).all() and (frac[4:] == 0).all()
+    assert ((frac[:4, 3] > 0) & (frac[:4, 3] < 0.02)).all()  # the bilinear resize spreads the edge a little
+    torch.testing.assert_close(frac[:4].sum(1), torch.full((4,), 3.0))  # ... and keeps its area
+
+
+def test_stand_in_content_crop_is_exact_and_leaves_padding_cells_zero():
+    """The stand-in's 16-px cells do not overlap: cropping to the content rows (16-px aligned)
+    changes nothing on the content cells; the cells not computed are zero."""
+    torch.manual_seed(0)
+    x = torch.rand(3, 3, 64, 96)
+    full = TinySemanticEncoder(crop_to_content=False)
+    crop = TinySemanticEncoder()
+    assert crop.geometry(64, 96).extent == (96, 128) and full.geometry(64, 96).extent == (128, 128)
+    a, b = full(x), crop(x)
+    hg, wg = sam_content_grid(64, 96, 8)
+    torch.testing.assert_close(b[..., :hg, :wg], a[..., :hg, :wg], rtol=0, atol=1e-6)
+    assert (b[..., 6:, :] == 0).all()
+    portrait = crop(x.transpose(-1, -2))  # the content columns of a portrait image
+    torch.testing.assert_close(portrait[..., :wg, :hg], full(x.transpose(-1, -2))[..., :wg, :hg], rtol=0, atol=1e-6)
+    # chunking: the same features in any number of calls
+    torch.testing.assert_close(TinySemanticEncoder(chunk=1)(x), b, rtol=0, atol=0)
+
+
+def test_forward_returns_the_adapters_sam_features_and_skips_pose_on_request():
+    torch.manual_seed(0)
+    model = SemiSMD(ModelConfig(**SMALL, num_cameras=2)).eval()
+    images, K, E = make_batch(1, N=2)
+    with torch.no_grad():
+        out = model(images, K, E)
+        depth_only = model(images, K, E, with_pose=False)
+        direct = model.sam_features(images.reshape(4, 3, H, W))
+    assert out["sam"].shape == (1, 2, 2, 256, 8, 8) and not out["sam"].requires_grad
+    torch.testing.assert_close(out["sam"].reshape(4, 256, 8, 8), direct, rtol=0, atol=0)
+    assert set(depth_only) == {"disp", "depth", "sam"}
+    torch.testing.assert_close(depth_only["depth"][0], out["depth"][0], rtol=0, atol=0)
+    assert "sam" not in SemiSMD(ModelConfig(**SMALL, num_cameras=2, use_sam=False)).eval()(images, K, E)
+
+
+def test_lower_sam_input_size_gives_a_coarser_grid_end_to_end():
+    """model.sam_input_size: the stand-in at 64 px (a 4 x 4 grid) trains through the adapter and
+    the semantic loss; MobileSAM at 512 px gives a 32 x 32 grid."""
+    from semismd.losses import LossConfig, SemiSMDLoss
+
+    torch.manual_seed(0)
+    model = SemiSMD(ModelConfig(**SMALL, num_cameras=2, sam_input_size=64))
+    images, K, E = make_batch(1, N=2)
+    out = model(images, K, E)
+    assert out["sam"].shape[-2:] == (4, 4)
+    batch = {"images": images, "K": K, "E": E}
+    total, terms = SemiSMDLoss(LossConfig(use_depth=False, use_curvature=False))(out, batch, model.sam_features)
+    total.backward()
+    assert float(terms["semantic"]) > 0 and model.adapter.convs[0][0].weight.grad.abs().sum() > 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        enc = MobileSAMEncoder(None, input_size=512)
+    assert enc.geometry(448, 800).extent == (512, 512)  # 287 rows -> 448 + the 112-px margin: the whole square
+    with torch.no_grad():
+        f = enc(torch.rand(1, 3, 448, 800))
+    assert f.shape == (1, 256, 32, 32) and f[..., :18, :].abs().sum() > 0

@@ -7,6 +7,7 @@ single file mobile_sam/modeling/tiny_vit_sam.py is loaded by path with a stand-i
 from __future__ import annotations
 
 import importlib.util
+import warnings
 import sys
 import types
 from pathlib import Path
@@ -121,3 +122,115 @@ def test_mobilesam_checkpoint_loads_image_encoder_weights(tmp_path):
     torch.save(full, path)
     with pytest.raises(ValueError, match=r"mobile_sam.pt.*neck.0.weight"):
         MobileSAMEncoder(path)
+
+
+# --------------------------------------------------------------------------- content crop (issue 14)
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "ddad_dgp"
+MOBILE_SAM_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "mobile_sam.pt"
+
+
+def _randomize(module: nn.Module, seed: int = 1) -> None:
+    """Non-trivial BN statistics, affine and relative-position biases (a misplaced term shows)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, t in module.state_dict().items():
+            if t.dtype.is_floating_point:
+                if name.endswith("running_var"):
+                    t.copy_(torch.rand(t.shape, generator=g) + 0.5)
+                elif name.endswith(("bn.weight", "bn.bias", "running_mean", "attention_biases")):
+                    t.copy_(torch.randn(t.shape, generator=g) * 0.2 + (1.0 if name.endswith("bn.weight") else 0.0))
+
+
+def _real_image(H: int = 448, W: int = 800) -> torch.Tensor:
+    import cv2
+
+    paths = sorted((REAL / "scene_01" / "rgb" / "CAMERA_01").glob("*.jpg"))
+    if not paths:
+        pytest.skip(f"no real DDAD image under {REAL}")
+    rgb = cv2.cvtColor(cv2.imread(str(paths[0])), cv2.COLOR_BGR2RGB)
+    return torch.from_numpy(cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)).permute(2, 0, 1)[None].float() / 255
+
+
+def _crop_errors(enc, reference, image):
+    """Relative L2 difference of the content cells, overall and of the worst grid row, between the
+    encoder (cropping) and the reference module on MobileSAM's padded 1024 x 1024 square."""
+    from semismd.model.sam import sam_content_grid
+
+    hg, wg = sam_content_grid(*image.shape[-2:])
+    with torch.no_grad():
+        ref = reference(enc.preprocess(image))[..., :hg, :wg]
+        out = enc(image)
+    d = out[..., :hg, :wg] - ref
+    rows = d.square().sum((0, 1, 3)).sqrt() / ref.square().sum((0, 1, 3)).sqrt()
+    return float(d.norm() / ref.norm()), float(rows.max()), out, hg
+
+
+def test_content_crop_matches_mobilesam_on_its_padded_square_on_the_content_cells():
+    """MobileSAM's encoder on a 448 x 800 real image's content rows (784 of 1024) against the
+    MobileSAM reference code on the whole padded square.  Measured with these random weights:
+    2.3e-5 relative overall, 1.0e-4 on the worst row (the last); without the 112-px margin
+    (672 rows) 1.6e-3 and 7e-3, cropping at the content's 16-px rows (576) 0.13 and 0.72: the
+    margin is what keeps the crop close."""
+    from semismd.model.sam import MobileSAMEncoder
+
+    torch.manual_seed(0)
+    reference = _reference_encoder()
+    _randomize(reference)
+    reference.eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        enc = MobileSAMEncoder(None)
+    enc.encoder.load_state_dict(reference.state_dict(), strict=True)
+    image = _real_image()
+    assert enc.geometry(448, 800).extent == (784, 1024)
+    rel, worst, out, hg = _crop_errors(enc, reference, image)
+    assert rel < 1e-4 and worst < 5e-4, (rel, worst)
+    assert (out[..., 49:, :] == 0).all()  # the cells below the crop are not computed
+    enc.crop_margin = 0  # the content rounded up to whole stage-2 windows only: 672 rows
+    rel0, worst0, _, _ = _crop_errors(enc, reference, image)
+    assert rel0 > 5 * rel and worst0 > 1e-3, (rel0, worst0)
+
+
+@pytest.mark.skipif(not MOBILE_SAM_WEIGHTS.is_file(), reason=f"needs MobileSAM's weights at {MOBILE_SAM_WEIGHTS}")
+def test_content_crop_with_mobilesams_own_weights():
+    """The same comparison with the official weights (not available on the development machines:
+    run it where weights/mobile_sam.pt exists).  Random weights give 2e-5; the bound here is 1 %."""
+    from semismd.model.sam import MobileSAMEncoder
+
+    reference = _reference_encoder()
+    enc = MobileSAMEncoder(MOBILE_SAM_WEIGHTS)
+    reference.load_state_dict(enc.encoder.state_dict(), strict=True)
+    reference.eval()
+    rel, worst, _, _ = _crop_errors(enc, reference, _real_image())
+    print(f"content crop vs padded square with MobileSAM's weights: {rel:.2e} overall, {worst:.2e} worst row")
+    assert rel < 1e-2 and worst < 5e-2, (rel, worst)
+
+
+def test_grad_checkpointing_gives_the_same_input_gradient_and_keeps_less():
+    """The semantic loss's gradient into the warped image through the frozen encoder: the same
+    with and without per-block checkpointing, with a fraction of the tensors saved for backward."""
+    torch.manual_seed(0)
+    enc = mobilesam_tiny_vit().eval()
+    _randomize(enc)
+    enc.requires_grad_(False)
+    x0 = torch.randn(1, 3, 224, 448)
+    grads, saved = [], []
+    for ckpt in (False, True):
+        enc.grad_checkpointing = ckpt
+        x = x0.clone().requires_grad_(True)
+        nbytes = [0]
+
+        def pack(t):
+            nbytes[0] += t.numel() * t.element_size()
+            return t
+
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            y = enc(x)
+        (y * torch.linspace(-1, 1, y.numel()).reshape(y.shape)).sum().backward()
+        grads.append(x.grad)
+        saved.append(nbytes[0])
+    assert grads[0].abs().sum() > 0
+    torch.testing.assert_close(grads[1], grads[0], rtol=1e-4, atol=1e-6)
+    assert saved[1] < 0.1 * saved[0], saved
+    with torch.no_grad():  # no gradient wanted: checkpointing does not get in the way
+        torch.testing.assert_close(enc(x0), y.detach(), rtol=1e-5, atol=1e-5)
