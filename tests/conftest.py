@@ -3,6 +3,7 @@
 ``synthetic_shards``: a tiny shard set of the synthetic world, built once per test session
 (2 scenes x 3 frames at 64x96, 2 samples per shard -> 3 shards, 6 samples; seed 0, split train).
 ``synthetic_world_small``: the SyntheticWorld it was built from (render() gives the exact ground truth).
+Tests marked ``cuda`` are skipped, with the reason, where torch sees no CUDA device.
 """
 from __future__ import annotations
 
@@ -15,6 +16,19 @@ from pipeline.writer import write_shards
 
 SMALL_WORLD = dict(scenes=2, frames_per_scene=3, height=64, width=96, seed=0, split="train")
 SMALL_SAMPLES_PER_SHARD = 2
+
+
+def pytest_collection_modifyitems(config, items):
+    cuda_items = [item for item in items if "cuda" in item.keywords]
+    if not cuda_items:
+        return
+    import torch
+
+    if torch.cuda.is_available():
+        return
+    skip = pytest.mark.skip(reason="needs a CUDA GPU (run jobs/gpu_check.sh on a machine with one)")
+    for item in cuda_items:
+        item.add_marker(skip)
 
 
 @pytest.fixture(scope="session")
