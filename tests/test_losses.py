@@ -532,3 +532,36 @@ def test_semantic_options_are_validated_and_reach_the_training_config():
     assert (cfg.loss.semantic_source, cfg.loss.semantic_every, cfg.model.sam_input_size) == ("features", 4, 64)
     with pytest.raises(ConfigError, match="semantic_source"):
         load_config(recipe, ["--set", "loss.semantic_source=nope"])
+
+
+def test_semantic_loss_against_its_form_before_issue_14():
+    """Before: mean over all g x g cells of |SAM(tgt·m) - SAM(warped·m)| (the encoder run on the
+    masked target too).  Now: the unmasked target's features, invalid warped pixels replaced by the
+    target's, the mean over the valid cells.  The values differ by the share of valid content cells
+    (1.8-4.5x here; the balancing divides each loss by its own magnitude, so the scale does not
+    reach training) and the gradient into depth points the same way (cosine 0.86-0.99 measured
+    with the stand-in on the synthetic world; MobileSAM's random weights give near-constant
+    features, so its figures need its real weights)."""
+    from semismd.model.sam import TinySemanticEncoder
+
+    batch, dense, _, T_cam = _synthetic_batch(B=1, H=96, W=160)
+    enc = TinySemanticEncoder()
+    N, H, W = 6, 96, 160
+    tgt, src = batch["images"][0, 0], batch["images"][0, 1]
+    notsky = 1 - batch["sky"][0]
+    d = (dense[0, 0] * 1.2).requires_grad_(True)
+    _, per = L.reprojection_loss(tgt, src, [d], batch["K"][0, 0], batch["K"][0, 1], T_cam[0],
+                                 tgt_mask=notsky[0], src_mask=notsky[1], mode="pyramid")
+    warped, valid = per[0]["warped"], per[0]["valid"]
+    for n in range(N):
+        m = valid[n:n + 1].detach()
+        with torch.no_grad():
+            f_old = enc(tgt[n:n + 1] * m)
+            f_new = enc(tgt[n:n + 1])
+        old = (f_old - enc(warped[n:n + 1] * m)).abs().mean()
+        new = L.semantic_loss(f_new, warped[n:n + 1], valid[n:n + 1], enc, tgt[n:n + 1])
+        g_old, = torch.autograd.grad(old, d, retain_graph=True)
+        g_new, = torch.autograd.grad(new, d, retain_graph=True)
+        cos = torch.nn.functional.cosine_similarity(g_old.flatten(), g_new.flatten(), dim=0)
+        ratio = float((new / old).detach())
+        assert 1.2 < ratio < 6.0 and cos > 0.75, (n, ratio, float(cos))
