@@ -396,21 +396,25 @@ def measure(spec: dict) -> dict:
     else:
         res["rss_before_gib"] = _vm_status()["VmRSS"] / 2**30
         res["hwm_reset"] = _reset_hwm()
-    times = []
+    times, cpu_times = [], []
     for i in range(spec["warmup"] + spec["repeats"]):
         sync()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         sync()
-        dt = (time.perf_counter() - t0) * 1e3
+        dt, dc = (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
         if i >= spec["warmup"]:
             times.append(dt)
+            cpu_times.append(dc)
         if part != "infer" and not bool(torch.isfinite(out.detach()).all()):
             raise RuntimeError("non-finite training loss")
         del out
-    times.sort()
-    res["ms"] = times[len(times) // 2]
-    res["ms_all"] = times
+    res["ms_all"], res["cpu_ms_all"] = times, cpu_times
+    res["ms"] = sorted(times)[len(times) // 2]
+    # CPU time of all the process's threads: on a machine shared with other work it is much less
+    # disturbed than wall time (which also counts the time the threads waited for a core)
+    res["cpu_ms"] = sorted(cpu_times)[len(cpu_times) // 2]
+    res["ms_mean"] = sum(times) / len(times)  # loss.semantic_every=k: the mean over k steps is the cost
     if cuda:
         res["peak_allocated_mib"] = torch.cuda.max_memory_allocated(device) / 2**20
         res["peak_reserved_mib"] = torch.cuda.max_memory_reserved(device) / 2**20
@@ -547,23 +551,24 @@ def format_report(report: dict) -> str:
     if p:
         lines += [f"parameters: total {p['total']:,}  trainable {p['trainable']:,}  frozen {p['frozen']:,}",
                   "  " + "  ".join(f"{k} {v:,}" for k, v in p["by_module"].items()), ""]
-    hdr = f"{'checkout':14} {'device':6} {'size':8} {'part':5} {'ms':>10} {'ms/frame':>9} {'peak memory':>30} {'speed-up':>9} {'mem ratio':>9}"
+    hdr = (f"{'checkout':14} {'device':6} {'size':8} {'part':8} {'ms':>9} {'cpu ms':>9} {'ms/frame':>9} "
+           f"{'peak memory':>30} {'speed-up':>9} {'(cpu)':>7} {'mem ratio':>9}")
     lines += [hdr, "-" * len(hdr)]
     for e in report["results"]:
         c = e["config"]
         r = e["result"]
         size = f"{c['height']}x{c['width']}"
         if "error" in r:
-            lines.append(f"{c['label']:14} {c['device']:6} {size:8} {c['part']:5} {'-':>10} {'':>9} "
+            lines.append(f"{c['label']:14} {c['device']:6} {size:8} {c['part']:8} {'-':>9} {'':>9} {'':>9} "
                          f"{'not measured: ' + r['error']:>30}")
             continue
         per_frame = f"{r['ms_per_frame']:9.0f}" if "ms_per_frame" in r else f"{'':9}"
-        sp = e.get("speedup")
-        mr = e.get("memory_ratio")
-        lines.append(f"{c['label']:14} {c['device']:6} {size:8} {c['part']:5} {r['ms']:10.0f} {per_frame} "
-                     f"{_mem(r):>30} {'' if sp is None else f'{sp:8.2f}x':>9} {'' if mr is None else f'{mr:8.2f}x':>9}")
-    lines.append("speed-up = baseline time / this time; mem ratio = this peak / baseline peak "
-                 "(against the first --baseline, same device, size and part).")
+        sp, cs, mr = e.get("speedup"), e.get("cpu_speedup"), e.get("memory_ratio")
+        fmt = lambda v, w: "" if v is None else f"{v:{w - 1}.2f}x"
+        lines.append(f"{c['label']:14} {c['device']:6} {size:8} {c['part']:8} {r['ms']:9.0f} {r['cpu_ms']:9.0f} "
+                     f"{per_frame} {_mem(r):>30} {fmt(sp, 9):>9} {fmt(cs, 7):>7} {fmt(mr, 9):>9}")
+    lines.append("speed-up = baseline time / this time (wall; cpu: CPU time of the process's threads); mem ratio = "
+                 "this peak / baseline peak (against the first --baseline, same device, size and part).")
     for e in report["results"]:
         prof = e["result"].get("profile")
         if not prof:
@@ -624,8 +629,13 @@ def main(argv: list[str] | None = None) -> dict:
                     help="another checkout measured in the same run (ratios against the first)")
     ap.add_argument("--baseline-set", dest="baseline_sets", action="append", default=[],
                     metavar="model.KEY=VALUE|loss.KEY=VALUE", help="--set for the baseline checkouts")
+    ap.add_argument("--variant", action="append", default=[], metavar="NAME=model.KEY=VALUE[,loss.KEY=VALUE...]",
+                    help="this checkout again with these overrides (on top of --set), measured in the same run")
     ap.add_argument("--channels-last", action="store_true", help="channels-last convolution weights (CUDA)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the model (CUDA)")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="measure the whole list this many times, interleaved (A B A B ...); times are the median "
+                         "over all rounds' repeats, memory the largest (on a shared machine the load varies)")
     ap.add_argument("--rss-limit-gib", type=float, default=20.0, help="kill a measurement above this RSS (0: off)")
     ap.add_argument("--timeout-s", type=float, default=3600.0, help="kill a measurement after this long")
     ap.add_argument("--quick", action="store_true", help="64x96, stand-in SAM, 1 repeat, no warm-up (smoke test)")
@@ -664,7 +674,14 @@ def main(argv: list[str] | None = None) -> dict:
 
     overrides = parse_sets(args.sets, "--set")
     base_overrides = parse_sets(args.baseline_sets, "--baseline-set")
-    checkouts = [("this", str(REPO_ROOT))] + list(args.baseline)
+    variants: dict[str, dict] = {}
+    for v in args.variant:
+        name, sep, body = v.partition("=")
+        if not sep or not name or name == "this" or name in dict(args.baseline):
+            ap.error(f"--variant {v!r}: expected NAME=model.KEY=VALUE[,...] with a new NAME")
+        extra = parse_sets([x for x in body.split(",") if x], "--variant")
+        variants[name] = {k: {**overrides[k], **extra[k]} for k in ("model", "loss")}
+    checkouts = [("this", str(REPO_ROOT))] + [(n, str(REPO_ROOT)) for n in variants] + list(args.baseline)
     configs = [Config(label, path, dev, h, w, part) for dev in devices for (h, w) in args.sizes
                for part in args.parts for label, path in reversed(checkouts)]
     report = {"torch": torch.__version__, "threads": args.threads or torch.get_num_threads(), "sam": args.sam,
@@ -674,19 +691,42 @@ def main(argv: list[str] | None = None) -> dict:
               "params": param_counts(args.sam), "results": []}
     if torch.cuda.is_available():
         report["cuda_device"] = torch.cuda.get_device_name(0)
-    for cfg in configs:
-        spec = {"checkout": cfg.checkout, "device": cfg.device, "height": cfg.height, "width": cfg.width,
-                "cameras": args.cameras, "sam": args.sam, "sam_checkpoint": args.sam_checkpoint, "part": cfg.part,
-                "repeats": args.repeats, "warmup": args.warmup, "threads": args.threads, "profile": args.profile,
-                "channels_last": args.channels_last, "compile": args.compile,
-                # --set applies to this checkout only, --baseline-set to the baselines
-                "model": (overrides if cfg.label == "this" else base_overrides)["model"],
-                "loss": (overrides if cfg.label == "this" else base_overrides)["loss"]}
-        print(f"measuring {cfg.name()} ...", file=sys.stderr, flush=True)
-        res = run_worker(spec, args.rss_limit_gib, args.timeout_s, args.threads)
-        if "error" in res:
-            print(f"  {cfg.name()}: not measured: {res['error']}\n{res.get('log_tail', '')}", file=sys.stderr)
-        report["results"].append({"config": dataclasses.asdict(cfg), "result": res})
+    def settings(label: str) -> dict:
+        return overrides if label == "this" else variants.get(label, base_overrides)
+
+    report["variants"] = variants
+    merged: dict[int, dict] = {}
+    for rnd in range(max(1, args.rounds)):
+        for i, cfg in enumerate(configs):
+            spec = {"checkout": cfg.checkout, "device": cfg.device, "height": cfg.height, "width": cfg.width,
+                    "cameras": args.cameras, "sam": args.sam, "sam_checkpoint": args.sam_checkpoint, "part": cfg.part,
+                    "repeats": args.repeats, "warmup": args.warmup, "threads": args.threads,
+                    "profile": args.profile and rnd == 0, "channels_last": args.channels_last, "compile": args.compile,
+                    # --set applies to this checkout only, --baseline-set to the baselines
+                    "model": settings(cfg.label)["model"], "loss": settings(cfg.label)["loss"]}
+            print(f"measuring {cfg.name()} (round {rnd + 1}) ...", file=sys.stderr, flush=True)
+            res = run_worker(spec, args.rss_limit_gib, args.timeout_s, args.threads)
+            if "error" in res:
+                print(f"  {cfg.name()}: not measured: {res['error']}\n{res.get('log_tail', '')}", file=sys.stderr)
+            prev = merged.get(i)
+            if prev is None or "error" in prev:
+                merged[i] = res
+            elif "error" not in res:
+                for k in ("ms_all", "cpu_ms_all"):
+                    prev[k] = prev[k] + res[k]
+                prev["ms"] = sorted(prev["ms_all"])[len(prev["ms_all"]) // 2]
+                prev["cpu_ms"] = sorted(prev["cpu_ms_all"])[len(prev["cpu_ms_all"]) // 2]
+                prev["ms_mean"] = sum(prev["ms_all"]) / len(prev["ms_all"])
+                for k in ("peak_rss_gib", "peak_allocated_mib", "peak_reserved_mib"):
+                    if k in res:
+                        prev[k] = max(prev[k], res[k])
+                if "ms_per_frame" in prev:
+                    prev["ms_per_frame"] = prev["ms"] / G
+                if "samples_per_s" in prev:
+                    prev["samples_per_s"] = 1e3 / prev["ms"]
+                prev["rounds"] = prev.get("rounds", 1) + 1
+    for i, cfg in enumerate(configs):
+        report["results"].append({"config": dataclasses.asdict(cfg), "result": merged[i]})
     if args.baseline:
         base_label = args.baseline[0][0]
         index = {(e["config"]["label"], e["config"]["device"], e["config"]["height"], e["config"]["width"],
@@ -697,6 +737,7 @@ def main(argv: list[str] | None = None) -> dict:
             if c["label"] == base_label or b is None or "error" in r or "error" in b:
                 continue
             e["speedup"] = b["ms"] / r["ms"]
+            e["cpu_speedup"] = b["cpu_ms"] / r["cpu_ms"]
             key = "peak_rss_gib" if "peak_rss_gib" in r else "peak_allocated_mib"
             e["memory_ratio"] = r[key] / b[key]
     tv = table_v(report)
