@@ -634,7 +634,7 @@ class Training:
             with self.acc.accumulate(self.model):
                 outputs = self.model(batch["images"], batch["K"], batch["E"])
                 with self.acc.autocast():
-                    total, terms = self.loss_fn(outputs, batch, self.sam)
+                    total, terms = self.loss_fn(outputs, batch, self.sam, step=step)
                 finite = torch.isfinite(total.detach())
                 nonfinite += (~finite).double()
                 loss_sum += torch.where(finite, total.detach().double(), 0.0)
