@@ -44,14 +44,14 @@ _SCRIPT = textwrap.dedent(r'''
         real_loss = tr.SemiSMDLoss.__call__
         calls = [0]
 
-        def parked(self, outputs, batch, sam_encoder=None):
+        def parked(self, outputs, batch, sam_encoder=None, **kw):
             if calls[0] == 0:
                 (out / "parked.tmp").write_text(str(os.getpid()))
                 os.replace(out / "parked.tmp", marker)  # whole, never empty, when the test sees it
                 while not (out / "release").exists():
                     time.sleep(0.02)
             calls[0] += 1
-            return real_loss(self, outputs, batch, sam_encoder)
+            return real_loss(self, outputs, batch, sam_encoder, **kw)
 
         tr.SemiSMDLoss.__call__ = parked
 

@@ -27,9 +27,12 @@ def test_shipped_recipes():
     nus = load_config(REPO / "jobs/configs/nuscenes.yaml")
     ddad = load_config(REPO / "jobs/configs/ddad.yaml")
     syn = load_config(REPO / "jobs/configs/synthetic.yaml")
-    for c in (nus, ddad, syn):  # the paper's optimiser recipe in every one
+    for c in (nus, ddad):  # the paper's optimiser recipe in the real datasets' ones
         assert (c.optim.name, c.optim.lr, c.train.epochs, c.schedule.warmup_epochs, c.data.batch_size) == \
             ("adam", 1e-4, 100, 5.0, 1)
+    # the CPU recipe: the same optimiser on a short schedule (README: Decisions)
+    assert (syn.optim.name, syn.optim.lr, syn.train.epochs, syn.schedule.warmup_epochs, syn.data.batch_size) == \
+        ("adam", 5e-4, 10, 0.25, 1)
     assert (nus.data.dataset, nus.model.max_depth) == ("nuscenes", 80.0)
     assert (ddad.data.dataset, ddad.model.max_depth) == ("ddad", 200.0)
     assert syn.data.dataset == "synthetic" and syn.model.sam_encoder == "tiny"

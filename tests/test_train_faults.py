@@ -35,14 +35,14 @@ _WRAPPER = textwrap.dedent(r'''
         real = tr.SemiSMDLoss.__call__
         calls = [0]
 
-        def parked(self, outputs, batch, sam_encoder=None):
+        def parked(self, outputs, batch, sam_encoder=None, **kw):
             if calls[0] == park_at:
                 Path(str(marker) + ".tmp").write_text(str(os.getpid()))
                 os.replace(str(marker) + ".tmp", marker)  # whole, never empty, when the test sees it
                 while not release.exists():
                     time.sleep(0.02)
             calls[0] += 1
-            return real(self, outputs, batch, sam_encoder)
+            return real(self, outputs, batch, sam_encoder, **kw)
 
         tr.SemiSMDLoss.__call__ = parked
     sys.argv = sys.argv[1:]

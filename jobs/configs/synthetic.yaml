@@ -1,6 +1,9 @@
 # The embedded synthetic world at a small resolution, for CPU runs and the demo.
-# The optimiser recipe is the paper's; the model is shrunk (tiny SAM stand-in,
-# small STST grid) so a CPU trains it in minutes.
+# The model is shrunk (tiny SAM stand-in, small STST grid) so a CPU trains it in
+# minutes, and so is the schedule: the paper's lr 1e-4 with 5 warm-up epochs of 100
+# spends the first ~600 steps of a 128-pair world warming up, more than a CPU run
+# has.  lr 5e-4 (measured: val AbsRel 0.96 -> 0.61 after 64 steps; unchanged at 1e-4
+# after 32), a quarter-epoch warm-up, 10 epochs.  README: Decisions.
 job: synthetic
 data:
   dataset: synthetic
@@ -21,11 +24,11 @@ model:
   pose_channels: 16
 optim:
   name: adam
-  lr: 1.0e-4
+  lr: 5.0e-4
 schedule:
-  warmup_epochs: 5
+  warmup_epochs: 0.25
 train:
-  epochs: 100
+  epochs: 10
   log_every: 10
 eval:
   every_steps: 200
