@@ -112,7 +112,14 @@ def test_poses_match_the_raw_sensor_poses(shard_set):
         for g, idx in enumerate((t, s)):
             for n, cam in enumerate(RING):
                 T_world_cam = dgp_pose(samples[idx][cam]["datum"]["image"]["pose"])
-                np.testing.assert_allclose(p.T_world_ego[g] @ p.E[n], T_world_cam, atol=0.02)
+                # Measured residual over scene_02: 3.0e-4 on the rotation block (0.017 degrees) and 9.6 mm on
+                # the translation (the scene's own camera poses against ego pose x extrinsics, both float64);
+                # the bounds sit just above.  A camera paired with another's extrinsics, a transposed
+                # rotation or the other frame's ego pose is off by metres or by tens of degrees.
+                M = p.T_world_ego[g] @ p.E[n]
+                np.testing.assert_allclose(M[:3, :3], T_world_cam[:3, :3], atol=1e-3, rtol=0)
+                np.testing.assert_allclose(M[:3, 3], T_world_cam[:3, 3], atol=0.015, rtol=0)
+                np.testing.assert_array_equal(M[3], [0, 0, 0, 1])
         for n, cam in enumerate(RING):
             np.testing.assert_allclose(p.E[n], calib[cam][1], atol=1e-9)
 
