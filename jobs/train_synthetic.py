@@ -3,12 +3,14 @@
     python jobs/train_synthetic.py --demo
         The README's main command: builds small synthetic train/val shards under
         shards/synthetic/ if they are missing, trains a few minutes on the CPU
-        (96 steps at 64x96, lr 5e-4), evaluates, logs everything to MLflow (sqlite in
-        runs/synthetic/) and prints the command that opens the MLflow UI.
+        (96 steps at 64x96, lr 5e-4), evaluates before the first step, half-way and at
+        the end, logs everything to MLflow (sqlite in runs/synthetic/) and prints the
+        commands that open the MLflow UI and that compare the runs.
         Overrides still apply: --demo --train.epochs 1
 
     python jobs/train_synthetic.py --shards shards/synthetic --run NAME [--resume auto] [--set k=v ...]
 """
+import os
 import sys
 import time
 from pathlib import Path
@@ -22,9 +24,8 @@ from pipeline.train.trainer import job_main  # noqa: E402
 # The demo world: 4 scenes x 8 frames = 32 training pairs, 2 x 4 = 8 validation pairs, 64x96 px.
 DEMO_WORLD = {"train": (4, 8), "val": (2, 4)}
 DEMO_SIZE = (64, 96)
-# lr 5e-4, not the paper's 1e-4: the demo has ~100 steps, not 100 epochs (measured on this CPU:
-# val abs_rel 0.96 -> 0.61 after 64 steps at 5e-4; unchanged at 1e-4 after 32).
-DEMO_TRAIN = ["--optim.lr", "5e-4", "--train.epochs", "3", "--schedule.warmup_epochs", "0.5", "--train.log_every", "8",
+# The synthetic recipe's CPU schedule (lr 5e-4, a quarter-epoch warm-up) for 3 epochs: 96 steps.
+DEMO_TRAIN = ["--train.epochs", "3", "--train.log_every", "8", "--eval.at_start", "true",
               "--eval.every_steps", "48", "--checkpoint.every_steps", "48", "--data.num_workers", "1",
               "--data.val_num_workers", "1"]
 
@@ -66,7 +67,15 @@ def demo(recipe: str, overrides: list[str]) -> int:
                                 "--width", str(DEMO_SIZE[1]), "--samples-per-shard", "4", "--no-progress"])
         if rc != 0:
             return rc
-    return job_main(["--config", recipe, *over], recipe=Path(recipe), shard_command=shard_command)
+    rc = job_main(["--config", recipe, *over], recipe=Path(recipe), shard_command=shard_command)
+    if rc == 0 and cfg.tracking.enabled:
+        uri = cfg.tracking.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or \
+            f"sqlite:///{Path(cfg.runs_dir).resolve() / cfg.job / 'mlflow.db'}"
+        experiment = cfg.tracking.experiment or f"semismd-{cfg.data.dataset}"
+        print("compare this run with the others (the paper's tables beside ours, curves):\n"
+              f"  python jobs/compare_runs.py --experiment {experiment} --tracking-uri {uri} "
+              f"--out reports/synthetic --overwrite")
+    return rc
 
 
 if __name__ == "__main__":

@@ -326,9 +326,19 @@ def test_demo_command_end_to_end(tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     db = (tmp_path / "runs" / "synthetic" / "mlflow.db").resolve()
     assert f"mlflow ui --backend-store-uri sqlite:///{db}" in proc.stdout
-    assert "evaluation at step 32" in proc.stdout
+    assert "evaluation at step 0" in proc.stdout and "evaluation at step 32" in proc.stdout
     for split in ("train", "val"):
         assert (tmp_path / "shards" / split / "manifest.json").is_file()
+    # the comparison command it prints works as printed, and its table holds the demo's final AbsRel
+    line = next(l for l in proc.stdout.splitlines() if "jobs/compare_runs.py" in l).strip()
+    assert line.startswith("python jobs/compare_runs.py --experiment semismd-synthetic")
+    argv = line.split()[2:]
+    cmp_ = subprocess.run([sys.executable, str(REPO / "jobs" / "compare_runs.py"), *argv], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert cmp_.returncode == 0, cmp_.stdout[-3000:] + cmp_.stderr[-3000:]
+    final = json.loads(sorted((tmp_path / "runs" / "synthetic").glob("demo-*/eval/step-*.json"))[-1].read_text())
+    report = "\n".join(p.read_text() for p in (tmp_path / "reports" / "synthetic").glob("*.md"))
+    assert f"{final['metrics']['val/all/abs_rel']:.3f}" in report, report[:2000]
 
 
 def test_a_damaged_checkpoint_falls_back_to_the_previous_one_with_a_warning(tmp_path, shards, capsys):
