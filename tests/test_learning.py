@@ -1,0 +1,140 @@
+"""The model learns: metric depth and ego motion on synthetic worlds it never saw, judged by the
+world's exact LiDAR and odometry.
+
+These are the tests that notice when training stops producing a model: a learning rate never
+applied, a loss whose gradient does not reach the network or points the wrong way, a depth
+loss switched off, a warp with the wrong frame, an evaluation against the wrong frame.  Each
+trains the shipped synthetic recipe (``jobs/configs/synthetic.yaml``) on training worlds of seed
+0 and evaluates on validation worlds of seed 1 (other scenes, never seen in training), with the
+trainer's own evaluation at step 0 and at the end.  The bounds are measured (README: the
+learning benchmark), with a margin for the difference between machines' floating point.
+
+``jobs/benchmark_learning.py`` is the long form (a time budget per variant, curves, JSON); the
+last test runs it for a few steps and checks what it writes.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipeline.sources.synthetic import SyntheticWorld
+from pipeline.train.config import load_config
+from pipeline.writer import write_shards
+
+REPO = Path(__file__).resolve().parents[1]
+RECIPE = REPO / "jobs" / "configs" / "synthetic.yaml"
+H, W = 64, 96
+
+
+@pytest.fixture(scope="module")
+def worlds(tmp_path_factory) -> Path:
+    """16 training pairs (4 scenes x 4 frames, seed 0) and 6 validation pairs (2 x 3, seed 1)."""
+    root = tmp_path_factory.mktemp("learning_worlds")
+    write_shards(SyntheticWorld(4, 4, H, W, seed=0, split="train"), root / "train", samples_per_shard=4,
+                 progress=False)
+    write_shards(SyntheticWorld(2, 3, H, W, seed=1, split="val"), root / "val", samples_per_shard=3, progress=False)
+    return root
+
+
+def _train(worlds: Path, tmp_path: Path, steps: int, *sets: str) -> list[dict]:
+    """Train the shipped recipe for ``steps`` steps; the validation metrics at step 0 and at the end."""
+    from pipeline.train.trainer import run
+
+    tokens = ["--data.shards", str(worlds), "--runs_dir", str(tmp_path / "runs"), "--run", "learn",
+              "--set", f"train.max_steps={steps}", "--set", "eval.every_steps=0", "--set", "eval.at_start=true",
+              "--set", "checkpoint.every_steps=0", "--set", "eval.num_vis=0", "--set", "tracking.enabled=false",
+              "--set", "train.progress_bar=false", "--set", "data.num_workers=0", "--set", "data.val_num_workers=0"]
+    for kv in sets:
+        tokens += ["--set", kv]
+    res = run(load_config(RECIPE, tokens))
+    evals = sorted((Path(res.run_dir) / "eval").glob("step-*.json"))
+    return [json.loads(p.read_text())["metrics"] for p in evals]
+
+
+def _summary(m: dict) -> tuple[float, float, float]:
+    return m["val/all/abs_rel"], m["val/all/a1"], 100.0 * m["val/pose/trans_err_m"]
+
+
+def _settled(evals: list[dict]) -> tuple[float, float, float]:
+    """The median of the last three evaluations, metric by metric.  Short runs of this model swing
+    by +-0.1 in AbsRel from one evaluation to the next (measured; the swing depends on the float
+    rounding of the machine and thread count), so one evaluation is no fair judge."""
+    rows = [_summary(m) for m in evals[-3:]]
+    return tuple(sorted(col)[1] for col in zip(*rows))
+
+
+def test_a_short_run_learns_metric_depth_and_ego_motion_on_worlds_it_never_saw(worlds, tmp_path):
+    """120 steps of the full model (about a minute), evaluated every 20: validation AbsRel and the
+    ego-motion error fall well below the untrained model's and δ<1.25 rises.  Measured (64x96, 2
+    threads): step 0 AbsRel 0.744, δ<1.25 0.014, translation 130 cm/frame (the untrained net predicts
+    no motion); the last three evaluations AbsRel 0.514 / 0.512 / 0.479, δ<1.25 0.23 / 0.35 / 0.56,
+    translation 75 / 70 / 69 cm.  Fails when the schedule is not applied (lr 0), the depth loss's
+    gradient is cut or its sign flipped, the pose net receives no gradient, or the evaluation reads
+    another frame's LiDAR."""
+    evals = _train(worlds, tmp_path, 120, "eval.every_steps=20")
+    first, last = _summary(evals[0]), _settled(evals)
+    assert len(evals) == 7 and first[0] > 0.6 and first[2] > 110, first  # the untrained model, for scale
+    assert last[0] < LEARN_120["abs_rel"], (first, last)
+    assert last[1] > LEARN_120["a1"], (first, last)
+    assert last[2] < LEARN_120["trans_cm"], (first, last)
+
+
+@pytest.mark.slow
+def test_a_longer_run_learns_depth_and_ego_motion(worlds, tmp_path):
+    """400 steps of the full model (25 epochs of the 16 pairs, about 5 minutes), evaluated every 50.
+    Measured (2 threads): the last three evaluations AbsRel 0.432 / 0.410 / 0.419, δ<1.25 0.59 / 0.60 /
+    0.60, translation 74 / 74 / 73 cm (from 0.744, 0.014, 130 at step 0).  Far from issue 9's goals:
+    README, the learning benchmark."""
+    evals = _train(worlds, tmp_path, 400, "train.epochs=25", "eval.every_steps=50")
+    first, last = _summary(evals[0]), _settled(evals)
+    assert last[0] < LEARN_400["abs_rel"], (first, last)
+    assert last[1] > LEARN_400["a1"], (first, last)
+    assert last[2] < LEARN_400["trans_cm"], (first, last)
+
+
+def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_modules_are_absent(tmp_path, capsys):
+    """A few steps of two variants: the JSON holds one curve per variant, each with the untrained
+    point (step 0) and a later one, its metrics equal to the trainer's evaluation files; the SAM-off
+    variant's checkpoint has no adapter or SAM weights (a switched-off module has no parameters)."""
+    import torch
+
+    sys.path.insert(0, str(REPO / "jobs"))
+    import benchmark_learning
+
+    out = tmp_path / "learning.json"
+    rc = benchmark_learning.main([
+        "--minutes", "0.05", "--eval-minutes", "1", "--train-scenes", "1", "--train-frames", "2", "--val-scenes",
+        "1", "--val-frames", "2", "--variants", "full,no_sam", "--threads", "1", "--shards-dir",
+        str(tmp_path / "shards"), "--runs-dir", str(tmp_path / "runs"), "--json", str(out),
+        "--set", "tracking.enabled=false", "--set", "data.num_workers=0", "--set", "data.val_num_workers=0"])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert list(res["variants"]) == ["full", "no_sam"] and out.with_suffix(".png").exists()
+    for name, v in res["variants"].items():
+        pts = v["points"]
+        assert pts[0]["step"] == 0 and pts[-1]["step"] == v["steps"] > 0, (name, pts)
+        files = sorted((Path(v["run_dir"]) / "eval").glob("step-*.json"))
+        last = json.loads(files[-1].read_text())["metrics"]
+        assert pts[-1]["abs_rel"] == last["val/all/abs_rel"]
+        assert pts[-1]["trans_cm"] == pytest.approx(100 * last["val/pose/trans_err_m"])
+        ckpt = sorted((Path(v["run_dir"]) / "checkpoints").glob("step-*"))[-1]
+        weights = next(p for p in ckpt.rglob("*") if p.suffix in (".safetensors", ".bin", ".pt") and "model" in p.name)
+        if weights.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            keys = set(load_file(str(weights)))
+        else:
+            keys = set(torch.load(weights, map_location="cpu", weights_only=True))
+        has_adapter = any(k.startswith(("adapter.", "sam.")) for k in keys)
+        assert has_adapter == (name == "full"), (name, sorted(keys)[:5])
+    assert "no_sam" in capsys.readouterr().out
+
+
+# Bounds from the measured values (docstrings) with a margin for the run-to-run swing: AbsRel about
+# 20 % above what was measured, translation 50 %, δ<1.25 below the measured median.  Not the goals of issue 9 (AbsRel 0.10, 2 cm), which the
+# model does not reach yet: README, the learning benchmark.
+LEARN_120 = {"abs_rel": 0.62, "a1": 0.25, "trans_cm": 105.0}
+LEARN_400 = {"abs_rel": 0.50, "a1": 0.50, "trans_cm": 100.0}
