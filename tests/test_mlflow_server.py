@@ -52,7 +52,7 @@ def test_train_against_server_and_read_back(tmp_path, monkeypatch):
     assert list(df["run_id"]) == [res.mlflow_run_id]
     row = df.iloc[0]
     assert row["status"] == "FINISHED"
-    assert row["params.optim.lr"] == "0.0001"
+    assert row["params.optim.lr"] == "0.0005"  # the synthetic recipe's lr, as its YAML writes it (5.0e-4)
     assert row["metrics.train/loss"] > 0
     assert row["metrics.val/all/images"] == 12  # 2 val samples x 6 cameras
     client = MlflowClient(tracking_uri=SERVER)
