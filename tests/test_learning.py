@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from pipeline.sources.synthetic import SyntheticWorld
 from pipeline.train.config import load_config
@@ -49,7 +50,14 @@ def _train(worlds: Path, tmp_path: Path, steps: int, *sets: str) -> list[dict]:
               "--set", "train.progress_bar=false", "--set", "data.num_workers=0", "--set", "data.val_num_workers=0"]
     for kv in sets:
         tokens += ["--set", kv]
-    res = run(load_config(RECIPE, tokens))
+    # Two threads, as measured: the trajectory depends on the float rounding of the thread count, and
+    # other test modules set torch's thread count for the whole session.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        res = run(load_config(RECIPE, tokens))
+    finally:
+        torch.set_num_threads(threads)
     evals = sorted((Path(res.run_dir) / "eval").glob("step-*.json"))
     return [json.loads(p.read_text())["metrics"] for p in evals]
 
@@ -99,8 +107,6 @@ def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_module
     """A few steps of two variants: the JSON holds one curve per variant, each with the untrained
     point (step 0) and a later one, its metrics equal to the trainer's evaluation files; the SAM-off
     variant's checkpoint has no adapter or SAM weights (a switched-off module has no parameters)."""
-    import torch
-
     sys.path.insert(0, str(REPO / "jobs"))
     import benchmark_learning
 
