@@ -234,7 +234,7 @@ def _log_mlflow(uri, train_id, loaded, cfg, split, shard_dir, spec, res, out: Pa
         train = client.get_run(train_id)
         exp_id, train_name = train.info.experiment_id, train.info.run_name
     else:
-        name = cfg.tracking.experiment or f"semismd-{cfg.data.dataset}"
+        name = cfg.experiment
         exp = client.get_experiment_by_name(name)
         exp_id = exp.experiment_id if exp else client.create_experiment(name)
         train_name = loaded.run_dir.name if loaded.run_dir else loaded.source.name

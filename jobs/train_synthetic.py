@@ -10,7 +10,6 @@
 
     python jobs/train_synthetic.py --shards shards/synthetic --run NAME [--resume auto] [--set k=v ...]
 """
-import os
 import sys
 import time
 from pathlib import Path
@@ -67,15 +66,7 @@ def demo(recipe: str, overrides: list[str]) -> int:
                                 "--width", str(DEMO_SIZE[1]), "--samples-per-shard", "4", "--no-progress"])
         if rc != 0:
             return rc
-    rc = job_main(["--config", recipe, *over], recipe=Path(recipe), shard_command=shard_command)
-    if rc == 0 and cfg.tracking.enabled:
-        uri = cfg.tracking.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or \
-            f"sqlite:///{Path(cfg.runs_dir).resolve() / cfg.job / 'mlflow.db'}"
-        experiment = cfg.tracking.experiment or f"semismd-{cfg.data.dataset}"
-        print("compare this run with the others (the paper's tables beside ours, curves):\n"
-              f"  python jobs/compare_runs.py --experiment {experiment} --tracking-uri {uri} "
-              f"--out reports/synthetic --overwrite")
-    return rc
+    return job_main(["--config", recipe, *over], recipe=Path(recipe), shard_command=shard_command)
 
 
 if __name__ == "__main__":

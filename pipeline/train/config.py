@@ -183,6 +183,11 @@ class TrainConfig:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
 
+    @property
+    def experiment(self) -> str:
+        """The MLflow experiment of this config's runs: ``tracking.experiment``, else semismd-<dataset>."""
+        return self.tracking.experiment or f"semismd-{self.data.dataset}"
+
     def validate(self) -> "TrainConfig":
         _validate_trainer_sections(self)
         _validate_switches(self)

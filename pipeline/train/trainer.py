@@ -864,7 +864,7 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
     # -- 2. run folder (rank 0 decides, under the folder's lock) ------------------------------------
     uri, default_store = resolve_tracking_uri(cfg.tracking.tracking_uri, _job_dir(cfg))
     tracking_uri = uri if cfg.tracking.enabled else None
-    tracker = Tracker(acc, cfg.tracking.enabled, uri, cfg.tracking.experiment or f"semismd-{cfg.data.dataset}",
+    tracker = Tracker(acc, cfg.tracking.enabled, uri, cfg.experiment,
                       artifact_root=local_artifact_root(uri))
 
     def decide() -> RunPlan:
@@ -1071,6 +1071,9 @@ def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
               f"in {result.tracking_uri}")
         if result.tracking_uri.startswith("sqlite:///"):
             print(f"open the MLflow UI with:\n  mlflow ui --backend-store-uri {result.tracking_uri}")
+        print("compare this run with the others (the paper's tables beside ours, curves):\n"
+              f"  python jobs/compare_runs.py --experiment {cfg.experiment} --tracking-uri {result.tracking_uri} "
+              f"--out reports/{cfg.job} --overwrite")
     return 0
 
 
