@@ -77,16 +77,23 @@ def _random_eval_batches(seed=0, batches=4, B=2, H=6, W=8):
     return out
 
 
-def test_accumulator_means_per_camera_and_all_is_mean_of_camera_means():
-    acc = DepthMetricAccumulator(CAMS, 0.1, 80.0, median_scaled=True)
-    batches = _random_eval_batches()
+def _feed_and_reference(acc, batches, reference) -> dict[str, list]:
+    """Feed every batch to ``acc``; per camera, ``reference(pred [H,W], gt [H,W])`` of each image that
+    has a valid pixel (0.1 < gt < 80), in feeding order."""
     per_cam = {c: [] for c in CAMS}
     for pred, gt in batches:
         acc.update(pred, gt)
         for b in range(pred.shape[0]):
             for n, c in enumerate(CAMS):
                 if ((gt[b, n] > 0.1) & (gt[b, n] < 80)).any():
-                    per_cam[c].append(depth_errors(pred[b, n, 0], gt[b, n, 0], 0.1, 80.0))
+                    per_cam[c].append(reference(pred[b, n, 0], gt[b, n, 0]))
+    return per_cam
+
+
+def test_accumulator_means_per_camera_and_all_is_mean_of_camera_means():
+    acc = DepthMetricAccumulator(CAMS, 0.1, 80.0, median_scaled=True)
+    batches = _random_eval_batches()
+    per_cam = _feed_and_reference(acc, batches, lambda p, g: depth_errors(p, g, 0.1, 80.0))
     res = acc.compute()
     assert res["CAM_BACK"]["count"] == len(batches) * 2 - 1 and int(acc.skipped_images) == 1
     cam_means = {}
@@ -211,24 +218,18 @@ def test_median_scaled_accumulator_is_the_mean_of_per_image_median_scaled_errors
     valid pixels (Monodepth2's ratio), then clamped and scored; per camera the mean over images.
     Written out in numpy; catches a ratio inverted, a median over all pixels instead of the valid ones,
     torch's lower median for even counts, the scale applied after clamping."""
+    def median_scaled(pred, gt):
+        g, p = gt.double().numpy(), pred.double().numpy()
+        m = (g > 0.1) & (g < 80)
+        g, p = g[m], p[m]
+        p = np.clip(p * np.median(g) / np.median(p), 0.1, 80.0)
+        th = np.maximum(g / p, p / g)
+        return [np.mean(np.abs(g - p) / g), np.mean((g - p) ** 2 / g), np.sqrt(np.mean((g - p) ** 2)),
+                np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)), np.mean(th < 1.25),
+                np.mean(th < 1.25**2), np.mean(th < 1.25**3)]
+
     acc = DepthMetricAccumulator(CAMS, 0.1, 80.0, median_scaled=True)
-    batches = _random_eval_batches()
-    per_cam = {c: [] for c in CAMS}
-    for pred, gt in batches:
-        acc.update(pred, gt)
-        for b in range(pred.shape[0]):
-            for n, c in enumerate(CAMS):
-                g = gt[b, n, 0].double().numpy()
-                p = pred[b, n, 0].double().numpy()
-                m = (g > 0.1) & (g < 80)
-                if not m.any():
-                    continue
-                g, p = g[m], p[m]
-                p = np.clip(p * np.median(g) / np.median(p), 0.1, 80.0)
-                th = np.maximum(g / p, p / g)
-                per_cam[c].append([np.mean(np.abs(g - p) / g), np.mean((g - p) ** 2 / g), np.sqrt(np.mean((g - p) ** 2)),
-                                   np.sqrt(np.mean((np.log(g) - np.log(p)) ** 2)), np.mean(th < 1.25),
-                                   np.mean(th < 1.25**2), np.mean(th < 1.25**3)])
+    per_cam = _feed_and_reference(acc, _random_eval_batches(), median_scaled)
     res = acc.compute(median_scaled=True)
     for c in CAMS:
         ref = np.mean(per_cam[c], axis=0)

@@ -81,16 +81,9 @@ def test_state_dict_keys_shapes_and_count_match_reference():
 def test_output_matches_reference_with_copied_weights():
     torch.manual_seed(0)
     ref = _reference_encoder()
-    # Non-trivial values everywhere: random BN statistics, affine and relative-position biases
-    # (the reference initialises some of them to constants, which would hide a misplaced term).
-    g = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for name, t in ref.state_dict().items():
-            if t.dtype.is_floating_point:
-                if name.endswith("running_var"):
-                    t.copy_(torch.rand(t.shape, generator=g) + 0.5)
-                elif name.endswith(("bn.weight", "bn.bias", "running_mean", "attention_biases")):
-                    t.copy_(torch.randn(t.shape, generator=g) * 0.2 + (1.0 if name.endswith("bn.weight") else 0.0))
+    # Non-trivial values everywhere (the reference initialises some of them to constants, which
+    # would hide a misplaced term).
+    g = _randomize(ref, seed=1)  # its generator, continued below for the input
     ref.eval()
     ours = mobilesam_tiny_vit().eval()
     ours.load_state_dict(ref.state_dict(), strict=True)
@@ -129,8 +122,9 @@ REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "ddad_
 MOBILE_SAM_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "mobile_sam.pt"
 
 
-def _randomize(module: nn.Module, seed: int = 1) -> None:
-    """Non-trivial BN statistics, affine and relative-position biases (a misplaced term shows)."""
+def _randomize(module: nn.Module, seed: int = 1) -> torch.Generator:
+    """Non-trivial BN statistics, affine and relative-position biases (a misplaced term shows).
+    Returns the generator, for further draws in the same sequence."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for name, t in module.state_dict().items():
@@ -139,6 +133,7 @@ def _randomize(module: nn.Module, seed: int = 1) -> None:
                     t.copy_(torch.rand(t.shape, generator=g) + 0.5)
                 elif name.endswith(("bn.weight", "bn.bias", "running_mean", "attention_biases")):
                     t.copy_(torch.randn(t.shape, generator=g) * 0.2 + (1.0 if name.endswith("bn.weight") else 0.0))
+    return g
 
 
 def _real_image(H: int = 448, W: int = 800) -> torch.Tensor:
