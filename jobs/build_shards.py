@@ -59,7 +59,7 @@ def make_synthetic_source(args: argparse.Namespace):
 
     world = SyntheticWorld(scenes=args.scenes, frames_per_scene=args.frames_per_scene, height=args.height,
                            width=args.width, seed=args.seed, split=args.split, lidar_beams=args.lidar_beams,
-                           lidar_azimuth_steps=args.lidar_azimuth_steps)
+                           lidar_azimuth_steps=args.lidar_azimuth_steps, dense_depth=args.dense_depth)
     return world, world.config
 
 
@@ -76,6 +76,9 @@ def add_synthetic_command(sub) -> None:
                    help="LiDAR beams (default: 32 at 448 px high, scaled with the height, at least 4)")
     p.add_argument("--lidar-azimuth-steps", type=int, default=None,
                    help="LiDAR firings per turn (default: 1024 at 800 px wide, scaled with the width, at least 64)")
+    p.add_argument("--dense-depth", action=argparse.BooleanOptionalAction, default=None,
+                   help="carry the world's exact dense depth (member 'dense', evaluation truth; training never "
+                        "reads it) (default: on for --split val and test, off for train)")
     add_writer_options(p, default_out=lambda a: REPO_ROOT / "shards" / "synthetic" / a.split)
     p.set_defaults(make_source=make_synthetic_source)
 

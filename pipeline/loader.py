@@ -628,10 +628,11 @@ def _kind_specs(h: int, w: int, compact: bool) -> dict[str, tuple[tuple[int, ...
     if not compact:
         f32 = torch.float32
         return {"depth": ((G, N, 1, h, w), f32), "prior": ((G, N, 1, h, w), f32), "sky": ((G, N, 1, h, w), f32),
-                "occ": ((N, 1, h, w), f32)}
+                "occ": ((N, 1, h, w), f32), "dense": ((G, N, 1, h, w), f32)}
     nb = mask_bytes(h, w)
     return {"depth": ((G, N, 1, h, w), torch.int16), "prior": ((G, N, 1, h, w), torch.int16),
-            "sky": ((G, N, 1, nb), torch.uint8), "occ": ((N, 1, nb), torch.uint8)}
+            "sky": ((G, N, 1, nb), torch.uint8), "occ": ((N, 1, nb), torch.uint8),
+            "dense": ((G, N, 1, h, w), torch.int16)}
 
 
 def _batch_tensors(b: int, h: int, w: int, compact: bool, kinds: set, shared: bool) -> dict:
@@ -660,7 +661,7 @@ def _compact_codes(kind: str, arr: np.ndarray) -> np.ndarray:
     depth/prior: the uint16 codes (``schema.encode_depth`` / ``encode_prior``) as int16 bit patterns;
     masks: ``np.packbits`` of each image, row-major.
     """
-    if kind == "depth":
+    if kind in ("depth", "dense"):
         return schema.encode_depth(arr).view(np.int16)
     if kind == "prior":
         return schema.encode_prior(arr).view(np.int16)
@@ -687,7 +688,7 @@ def to_float_batch(batch: dict) -> dict:
         out["images"].div_(255.0)
     else:
         h, w = x.shape[-2], x.shape[-1]
-    for k, scale in (("depth", schema.DEPTH_SCALE), ("prior", schema.PRIOR_SCALE)):
+    for k, scale in (("depth", schema.DEPTH_SCALE), ("prior", schema.PRIOR_SCALE), ("dense", schema.DEPTH_SCALE)):
         if k in out and out[k].dtype == torch.int16:  # int16 holds the uint16 code's bits: widen, mask, then scale
             out[k] = (out[k].to(torch.int32) & 0xFFFF).to(torch.float32).div_(scale)
     for k in ("sky", "occ"):

@@ -24,6 +24,9 @@ Members of sample ``<key>`` (schema version 2)
                                bytes of ``uint16[H*W]`` ([0, 1] x 65535, row-major)
 ``<key>.f{g}.{n}.sky.zst``     sky mask: zstd of ``np.packbits`` (row-major, MSB first), 1 = sky
 ``<key>.{n}.occ.zst``          self-occlusion mask, the same layout, 1 = ego body (invalid)
+``<key>.f{g}.{n}.dense.zst``   exact dense depth (the synthetic world's, for evaluation only; no real
+                               dataset has it): zstd of the low then the high bytes of ``uint16[H*W]``
+                               (metres x 256 as the LiDAR depth, 0 = sky or beyond 255.99 m)
 
 All members but the JSONs and the images are optional; a member set is
 all-or-nothing per kind (every frame/camera or none).
@@ -72,7 +75,7 @@ CAMERA_RINGS: dict[str, tuple[str, ...]] = {
     "synthetic": ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT"),
 }
 
-OPTIONAL_KINDS = ("depth", "prior", "sky", "occ")
+OPTIONAL_KINDS = ("depth", "prior", "sky", "occ", "dense")
 _KEY_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 
@@ -109,6 +112,10 @@ def occ_member(n: int) -> str:
     return f"{n}.occ.zst"
 
 
+def dense_member(g: int, n: int) -> str:
+    return f"f{g}.{n}.dense.zst"
+
+
 def make_key(dataset: str, scene: str, timestamp: int | str) -> str:
     """``<dataset>-<scene>-<tgt timestamp>`` with anything but [A-Za-z0-9_-] replaced by '_'.
 
@@ -130,6 +137,8 @@ class FramePair:
     prior        float32 [G,N,H,W]   relative inverse depth in [0,1] (optional)
     sky          bool    [G,N,H,W]   True = sky (optional)
     occ          bool    [N,H,W]     True = ego-vehicle body (optional)
+    dense        float32 [G,N,H,W]   exact dense depth, metres along z, 0 = none/sky (optional; the
+                                     synthetic world's, for evaluation: training never reads it)
     """
 
     key: str
@@ -146,6 +155,7 @@ class FramePair:
     prior: np.ndarray | None = None
     sky: np.ndarray | None = None
     occ: np.ndarray | None = None
+    dense: np.ndarray | None = None
     extra: dict = field(default_factory=dict)  # free-form, JSON-serialisable (e.g. source tokens)
 
     @property
@@ -274,6 +284,8 @@ def encode_sample(s: FramePair) -> dict[str, bytes]:
                 out[prior_member(g, n)] = pack_prior(encode_prior(s.prior[g, n]))
             if s.sky is not None:
                 out[sky_member(g, n)] = pack_mask(s.sky[g, n])
+            if s.dense is not None:  # dense: the prior's byte-plane layout, of the depth's codes
+                out[dense_member(g, n)] = pack_prior(encode_depth(s.dense[g, n]))
     if s.occ is not None:
         for n in range(N):
             out[occ_member(n)] = pack_mask(s.occ[n])
@@ -345,6 +357,18 @@ def unpack_depth_into(data: bytes, out: np.ndarray, key: str = "?", member: str 
         out.view(np.uint16).reshape(-1)[idx] = values
 
 
+def unpack_dense_into(data: bytes, out: np.ndarray) -> None:
+    """Decompressed dense-depth member (2*H*W bytes) -> ``out`` [H,W], written in place: float32 metres
+    (0 = none), or, for a uint16/int16 ``out``, the stored codes (metres x 256)."""
+    h, w = out.shape
+    planes = np.frombuffer(data, np.uint8).reshape(2, h, w)
+    q = cv2.merge([planes[0], planes[1]]).view("<u2")[..., 0]
+    if out.dtype == np.float32:
+        np.divide(q, np.float32(DEPTH_SCALE), out=out, dtype=np.float32)
+    else:
+        np.copyto(out.view(np.uint16), q)
+
+
 def unpack_prior_into(data: bytes, out: np.ndarray) -> None:
     """Decompressed prior member (2*H*W bytes) -> ``out`` [H,W], written in place: float32 in [0, 1], or,
     for a uint16/int16 ``out``, the stored codes (x 65535; int16 holds the uint16 bit pattern).
@@ -409,7 +433,7 @@ def _decode_images_into(raw: dict, key: str, out: np.ndarray) -> None:
 def sample_members(kinds) -> list[str]:
     """Every member a sample with the optional ``kinds`` (e.g. ["depth", "sky"]) has, the checksum member last."""
     out = ["json"] + [image_member(g, n) for g in range(G) for n in range(N)]
-    per_frame = {"depth": depth_member, "prior": prior_member, "sky": sky_member}
+    per_frame = {"depth": depth_member, "prior": prior_member, "sky": sky_member, "dense": dense_member}
     for kind in OPTIONAL_KINDS:
         if kind not in kinds:
             continue
@@ -498,6 +522,7 @@ class SampleSlots:
     prior   float32 [G,N,H,W] in [0, 1], or uint16/int16 codes (x 65535); None: skip
     sky     bool [G,N,H,W], or uint8 [G,N,mask_bytes(H, W)] packed bits as stored; None: skip
     occ     bool [N,H,W], or uint8 [N,mask_bytes(H, W)]; None: skip
+    dense   float32 [G,N,H,W] metres, or uint16/int16 codes (metres x 256); None: skip
     """
 
     images: np.ndarray
@@ -505,6 +530,7 @@ class SampleSlots:
     prior: np.ndarray | None = None
     sky: np.ndarray | None = None
     occ: np.ndarray | None = None
+    dense: np.ndarray | None = None
 
 
 def decode_pixels(raw: dict, header: SampleHeader, slots: SampleSlots) -> None:
@@ -521,7 +547,8 @@ def decode_pixels(raw: dict, header: SampleHeader, slots: SampleSlots) -> None:
     for kind, member_fn, size, unpack in (
             ("depth", depth_member, None, lambda d, o, m: unpack_depth_into(d, o, key, m)),
             ("prior", prior_member, 2 * h * w, lambda d, o, m: unpack_prior_into(d, o)),
-            ("sky", sky_member, nb, lambda d, o, m: unpack_mask_into(d, o))):
+            ("sky", sky_member, nb, lambda d, o, m: unpack_mask_into(d, o)),
+            ("dense", dense_member, 2 * h * w, lambda d, o, m: unpack_dense_into(d, o))):
         out = getattr(slots, kind)
         if kind in header.kinds and out is not None:
             for g in range(G):
@@ -548,10 +575,11 @@ def decode_sample(raw: dict) -> FramePair:
         depth=np.empty((G, N, h, w), np.float32) if "depth" in k else None,
         prior=np.empty((G, N, h, w), np.float32) if "prior" in k else None,
         sky=np.empty((G, N, h, w), bool) if "sky" in k else None,
-        occ=np.empty((N, h, w), bool) if "occ" in k else None)
+        occ=np.empty((N, h, w), bool) if "occ" in k else None,
+        dense=np.empty((G, N, h, w), np.float32) if "dense" in k else None)
     decode_pixels(raw, header, slots)
     return dataclasses.replace(header.pair, images=slots.images, depth=slots.depth, prior=slots.prior,
-                               sky=slots.sky, occ=slots.occ)
+                               sky=slots.sky, occ=slots.occ, dense=slots.dense)
 
 
 # ----------------------------------------------------------------------------- validate
@@ -624,3 +652,7 @@ def _validate(s: FramePair, check_values: bool) -> None:
         _shape(key, sky_member(0, 0), s.sky, (G, N, h, w), "b")
     if s.occ is not None:
         _shape(key, occ_member(0), s.occ, (N, h, w), "b")
+    if s.dense is not None:
+        _shape(key, dense_member(0, 0), s.dense, (G, N, h, w), "f", check_values)
+        if check_values and np.any(np.asarray(s.dense) < 0):
+            raise ShardSchemaError(key, dense_member(0, 0), "negative depth")

@@ -126,7 +126,7 @@ def rebuild_command(manifest: dict, where: str) -> str:
         raise ValueError(f"source {name!r} has no command line in jobs/build_shards.py")
     cmd = ["python", "jobs/build_shards.py", name, "--out", str(where)]
     known = {k for k, _ in _FLAGS[name]} | _DERIVED.get(name, set())
-    known |= {"image_size", "depth_range", "skip_static", "priors", "scenes"}
+    known |= {"image_size", "depth_range", "skip_static", "priors", "scenes", "dense_depth"}
     unknown = sorted(set(args) - known)
     if unknown:
         raise ValueError(f"build arguments {unknown} have no command-line flag (built through the Python API)")
@@ -139,6 +139,8 @@ def rebuild_command(manifest: dict, where: str) -> str:
         cmd += ["--depth-min", repr(float(args["depth_range"][0])), "--depth-max", repr(float(args["depth_range"][1]))]
     if args.get("skip_static"):
         cmd.append("--skip-static")
+    if "dense_depth" in args:
+        cmd.append("--dense-depth" if args["dense_depth"] else "--no-dense-depth")
     if name == "ddad" and args.get("scenes"):
         cmd += ["--scenes", *map(str, args["scenes"])]
     if args.get("priors"):

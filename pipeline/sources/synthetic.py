@@ -440,13 +440,16 @@ class SyntheticWorld:
     split             "train", "val" or "test": disjoint scene layouts for one seed
     lidar_beams       LiDAR beams (elevation channels); None: scaled to the image (``default_lidar``)
     lidar_azimuth_steps  LiDAR firings per revolution; None: scaled to the image (``default_lidar``)
+    dense_depth       carry the exact dense depth as the optional ``dense`` member (evaluation truth;
+                      training never reads it); None: on for the val and test splits, off for train
     """
 
     name = "synthetic"
     version = GENERATOR_VERSION
 
     def __init__(self, scenes: int, frames_per_scene: int, height: int, width: int, seed: int = 0,
-                 split: str = "train", lidar_beams: int | None = None, lidar_azimuth_steps: int | None = None):
+                 split: str = "train", lidar_beams: int | None = None, lidar_azimuth_steps: int | None = None,
+                 dense_depth: bool | None = None):
         if scenes < 1:
             raise ValueError(f"SyntheticWorld: scenes must be >= 1, got {scenes}")
         if frames_per_scene < 2:
@@ -464,6 +467,7 @@ class SyntheticWorld:
         beams, steps = default_lidar(self.height, self.width)
         self.lidar_beams = int(beams if lidar_beams is None else lidar_beams)
         self.lidar_azimuth_steps = int(steps if lidar_azimuth_steps is None else lidar_azimuth_steps)
+        self.dense_depth = bool(split != "train" if dense_depth is None else dense_depth)
         self.E = rig_extrinsics()
         self.K = rig_intrinsics(self.height, self.width)
         self.T_ego_lidar = lidar_extrinsic()
@@ -475,7 +479,7 @@ class SyntheticWorld:
         """The arguments that determine every byte of the output (recorded as build arguments)."""
         return {"scenes": self.scenes, "frames_per_scene": self.frames_per_scene, "height": self.height,
                 "width": self.width, "seed": self.seed, "split": self.split, "lidar_beams": self.lidar_beams,
-                "lidar_azimuth_steps": self.lidar_azimuth_steps}
+                "lidar_azimuth_steps": self.lidar_azimuth_steps, "dense_depth": self.dense_depth}
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -520,6 +524,8 @@ class SyntheticWorld:
             K=np.stack([self.K, self.K]), E=self.E.copy(), T_world_ego=np.stack([f["T_world_ego"] for f in frames]),
             depth_range=DEPTH_RANGE, depth=np.stack([f["lidar_depth"] for f in frames]),
             prior=np.stack([f["prior"] for f in frames]), sky=np.stack([f["sky"] for f in frames]),
+            dense=np.stack([np.where(np.isfinite(f["depth"]), f["depth"], 0.0).astype(np.float32) for f in frames])
+            if self.dense_depth else None,
             extra={"generator": GENERATOR_VERSION, "seed": self.seed, "split": self.split, "scene_index": spec.scene},
         )
         return SyntheticRender(pair=pair, depth=np.stack([f["depth"] for f in frames]),

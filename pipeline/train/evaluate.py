@@ -12,6 +12,11 @@ that step (tested).
   each other under ``val_<cap>m/`` (``val_80m/all/abs_rel``); no caps = each sample's own D_max
   (its shard ``depth_range``) under ``val/``.  Pose: predicted ``T_src_tgt`` against odometry
   ``inv(T_world_ego[:,1]) @ T_world_ego[:,0]``, logged once under the first prefix.
+* Dense truth: where the shards carry the exact dense depth (the synthetic world's optional
+  ``dense`` member, on by default for its validation worlds), the same metrics against it, over
+  every non-sky pixel of f0, under ``val_dense/`` (``val_dense_<cap>m/``) beside the LiDAR ones.
+  LiDAR at low resolution is a few beams on nearly fixed rows: a model can fit those rows and be
+  poor everywhere else (issue 18), which only the dense metrics show.
 * Across ranks: each rank runs the un-wrapped model (no DDP collectives in the forward: ranks
   may hold different numbers of batches) over its share (the loader's evaluation mode reads
   every sample exactly once across ranks), accumulates integer fixed-point sums locally and
@@ -46,6 +51,8 @@ from semismd.metrics import DEPTH_METRICS, POSE_METRICS, DepthMetricAccumulator
 
 PREFIX = "val"
 PARTIAL_PREFIX = "val_partial"
+#: Metrics against the exact dense depth (synthetic shards' ``dense`` member) go under this prefix.
+DENSE_PREFIX = "val_dense"
 PARTIAL_TAG = "semismd.partial_evaluation"
 EVAL_FORMAT = "semismd-eval"
 EVAL_FORMAT_VERSION = 1
@@ -103,9 +110,12 @@ class EvalSpec:
         return self.max_depths or (None,)
 
 
-def cap_prefix(index: int, cap: float | None, complete: bool = True) -> str:
-    """Metric prefix of the ``index``-th cap: ``val``, ``val_80m``; ``val_partial``... when not complete."""
+def cap_prefix(index: int, cap: float | None, complete: bool = True, dense: bool = False) -> str:
+    """Metric prefix of the ``index``-th cap: ``val``, ``val_80m``; ``val_partial``... when not complete;
+    ``val_dense``, ``val_dense_80m`` (``val_partial_dense``...) for the metrics against the dense truth."""
     base = PREFIX if complete else PARTIAL_PREFIX
+    if dense:
+        base = DENSE_PREFIX if complete else f"{PARTIAL_PREFIX}_dense"
     return base if index == 0 else f"{base}_{cap:g}m"  # MLflow metric names may not hold "@"
 
 
@@ -141,6 +151,10 @@ class EvalResult:
     sample_max_depth: float | None = None
     vis: list[Path] = field(default_factory=list)
     vis_missing: list[str] = field(default_factory=list)  # fixed samples rank 0 did not get to render
+    dense: list[CapResult] = field(default_factory=list)
+    """The same caps against the exact dense depth (every non-sky pixel), when the shards carry it
+    (the synthetic world's ``dense`` member); empty otherwise.  The LiDAR rows (``caps``) are what a
+    real dataset can measure; at low resolution they are a few beams on nearly fixed rows."""
 
     @property
     def complete(self) -> bool:
@@ -148,6 +162,9 @@ class EvalResult:
 
     def prefix(self, i: int) -> str:
         return cap_prefix(i, self.caps[i].max_depth, self.complete)
+
+    def dense_prefix(self, i: int) -> str:
+        return cap_prefix(i, self.dense[i].max_depth, self.complete, dense=True)
 
     def cap_value(self, i: int) -> float | None:
         """The cap of entry i in metres (the samples' shared D_max for a None cap)."""
@@ -168,6 +185,12 @@ class EvalResult:
                 out[f"{p}/{cam}/images"] = float(vals["count"])
             if self.cap_value(i) is not None:
                 out[f"{p}/max_depth_m"] = float(self.cap_value(i))
+        for i, c in enumerate(self.dense):
+            p = self.dense_prefix(i)
+            for cam, vals in c.depth.items():
+                for k in DEPTH_METRICS:
+                    out[f"{p}/{cam}/{k}"] = float(vals[k])
+                out[f"{p}/{cam}/images"] = float(vals["count"])
         p0 = self.prefix(0)
         for k in POSE_METRICS:
             out[f"{p0}/pose/{k}"] = float(self.pose[k])
@@ -195,7 +218,10 @@ class EvalResult:
         if not self.complete:
             lines.append(f"WARNING: PARTIAL EVALUATION: {self.partial_message()}")
         for i, c in enumerate(self.caps):
-            lines.append(f"[{self.prefix(i)}] {self._cap_label(i)}")
+            lines.append(f"[{self.prefix(i)}] {self._cap_label(i)}, against LiDAR")
+            lines.append(c.table)
+        for i, c in enumerate(self.dense):
+            lines.append(f"[{self.dense_prefix(i)}] {self._cap_label(i)}, against the exact dense depth")
             lines.append(c.table)
         lines.append(f"pose vs odometry ({self.pose['count']} samples): translation {self.pose['trans_err_m']:.4f} m, "
                      f"rotation {self.pose['rot_err_deg']:.4f} deg")
@@ -212,19 +238,21 @@ class EvalResult:
 
     def to_json(self) -> dict:
         """The evaluation as a JSON-able dict (NaN -> null); ``metrics`` is what MLflow gets."""
-        caps = []
-        for i, c in enumerate(self.caps):
+        def cap_json(i: int, c: CapResult, prefix: str) -> dict:
             cams = {cam: {**{k: _num(v[k]) for k in DEPTH_METRICS}, "images": int(v["count"])}
                     for cam, v in c.depth.items()}
-            caps.append({"prefix": self.prefix(i), "max_depth": self.cap_value(i), "per_sample_cap": c.max_depth is None,
-                         "cameras": {k: v for k, v in cams.items() if k != "all"}, "all": cams["all"],
-                         "skipped_images": c.skipped_images, "table": c.table})
+            return {"prefix": prefix, "max_depth": self.cap_value(i), "per_sample_cap": c.max_depth is None,
+                    "cameras": {k: v for k, v in cams.items() if k != "all"}, "all": cams["all"],
+                    "skipped_images": c.skipped_images, "table": c.table}
+
+        caps = [cap_json(i, c, self.prefix(i)) for i, c in enumerate(self.caps)]
+        dense = [cap_json(i, c, self.dense_prefix(i)) for i, c in enumerate(self.dense)]
         return {
             "format": EVAL_FORMAT, "version": EVAL_FORMAT_VERSION, "step": self.step,
             "complete": self.complete, "samples": self.samples, "expected_samples": self.expected_samples,
             "loader_stats": dict(self.loader_stats), "image_size": list(self.image_size) if self.image_size else None,
             "min_depth": self.spec.min_depth, "flip": self.spec.flip, "cameras": list(self.spec.cameras),
-            "caps": caps,
+            "caps": caps, "dense_caps": dense,
             "pose": {**{k: _num(self.pose[k]) for k in POSE_METRICS}, "samples": int(self.pose["count"])},
             "metrics": {k: _num(v) for k, v in self.metrics.items()},
         }
@@ -237,8 +265,11 @@ class EvalResult:
         lines += [f"{self.samples} samples (manifests: {self.expected_samples}), images {size}, "
                   f"min depth {self.spec.min_depth:g} m, metric (no median scaling)"
                   + (", flip post-processing" if self.spec.flip else ""), ""]
-        for i, c in enumerate(self.caps):
-            lines += [f"## `{self.prefix(i)}/`: {self._cap_label(i)}", "",
+        sections = [(self.prefix(i), c, "against LiDAR") for i, c in enumerate(self.caps)]
+        sections += [(self.dense_prefix(i), c, "against the exact dense depth") for i, c in enumerate(self.dense)]
+        for j, (prefix, c, what) in enumerate(sections):
+            i = j % len(self.caps)
+            lines += [f"## `{prefix}/`: {self._cap_label(i)}, {what}", "",
                       "| camera | " + " | ".join(METRIC_TITLES[k] for k in DEPTH_METRICS) + " | images |",
                       "|---|" + "---:|" * (len(DEPTH_METRICS) + 1)]
             for cam in list(self.spec.cameras) + ["all"]:
@@ -356,6 +387,8 @@ def evaluate(model: torch.nn.Module, loader, accelerator, spec: EvalSpec, *, ste
     was_training = model.training
     model.eval()
     accs = [DepthMetricAccumulator(spec.cameras, min_depth=spec.min_depth, max_depth=cap) for cap in spec.caps]
+    dense_accs = [DepthMetricAccumulator(spec.cameras, min_depth=spec.min_depth, max_depth=cap) for cap in spec.caps]
+    dense_seen = 0
     pose = DepthMetricAccumulator(spec.cameras, min_depth=spec.min_depth, max_depth=None)  # its pose part only
     seen = 0
     dmax_hi, dmax_lo, size = -math.inf, math.inf, (0, 0)
@@ -372,6 +405,12 @@ def evaluate(model: torch.nn.Module, loader, accelerator, spec: EvalSpec, *, ste
             dr, has = batch["depth_range"].cpu(), batch["has_depth"].cpu()
             for acc in accs:
                 acc.update(pred_c, gt_c, depth_range=dr, has_depth=has)
+            has_dense = batch.get("has_dense")
+            if has_dense is not None and bool(has_dense.any()):
+                dense_c, has_dense = batch["dense"][:, 0].float().cpu(), has_dense.cpu()
+                for acc in dense_accs:
+                    acc.update(pred_c, dense_c, depth_range=dr, has_depth=has_dense)
+                dense_seen += int(has_dense.sum())
             T = batch["T_world_ego"].double()
             pose.update_pose(T_pred.double().cpu(), (torch.linalg.inv(T[:, 1]) @ T[:, 0]).cpu())
             seen += pred.shape[0]
@@ -389,9 +428,9 @@ def evaluate(model: torch.nn.Module, loader, accelerator, spec: EvalSpec, *, ste
 
     # One sum-reduce of every integer state and count, one max-reduce of the depth range and size.
     stat_keys = sorted(getattr(loader, "stats", {}) or {})
-    counts = torch.tensor([seen, int(loader.num_samples)] + [int(loader.stats[k]) for k in stat_keys],
+    counts = torch.tensor([seen, int(loader.num_samples), dense_seen] + [int(loader.stats[k]) for k in stat_keys],
                           dtype=torch.int64)
-    parts = [a.state_tensor() for a in accs] + [pose.state_tensor(), counts]
+    parts = [a.state_tensor() for a in accs + dense_accs] + [pose.state_tensor(), counts]
     state = torch.cat(parts).to(device)
     extent = torch.tensor([dmax_hi, -dmax_lo, float(size[0]), float(size[1])], dtype=torch.float64, device=device)
     if accelerator.num_processes > 1:
@@ -401,21 +440,23 @@ def evaluate(model: torch.nn.Module, loader, accelerator, spec: EvalSpec, *, ste
         dist.all_reduce(extent, op=dist.ReduceOp.MAX)
     state, extent = state.cpu(), extent.cpu()
     off = 0
-    for a in accs + [pose]:
+    for a in accs + dense_accs + [pose]:
         n = a.state_tensor().numel()
         a.load_state_tensor(state[off:off + n])
         off += n
     counts = state[off:]
-    samples, expected = int(counts[0]), int(counts[1])
+    samples, expected, dense_samples = int(counts[0]), int(counts[1]), int(counts[2])
     hi, lo = float(extent[0]), -float(extent[1])
     caps = [CapResult(max_depth=cap, depth=a.compute(), table=a.format_table(), skipped_images=int(a.skipped_images))
             for cap, a in zip(spec.caps, accs)]
+    dense = [CapResult(max_depth=cap, depth=a.compute(), table=a.format_table(), skipped_images=int(a.skipped_images))
+             for cap, a in zip(spec.caps, dense_accs)] if dense_samples else []
     return EvalResult(step=step, spec=spec, caps=caps, pose=pose.compute_pose(), samples=samples,
                       expected_samples=expected,
-                      loader_stats={k: int(v) for k, v in zip(stat_keys, counts[2:].tolist())},
+                      loader_stats={k: int(v) for k, v in zip(stat_keys, counts[3:].tolist())},
                       image_size=(int(extent[2]), int(extent[3])) if samples else None,
                       sample_max_depth=hi if (samples and hi == lo) else None, vis=vis_paths,
-                      vis_missing=[k for k in (want or []) if not any(p.stem == k for p in vis_paths)])
+                      vis_missing=[k for k in (want or []) if not any(p.stem == k for p in vis_paths)], dense=dense)
 
 
 def _render(batch: dict, pred: torch.Tensor, gt: torch.Tensor, want: list[str] | None, spec: EvalSpec,
