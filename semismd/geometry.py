@@ -311,6 +311,11 @@ def inverse_warp(src_image: torch.Tensor, tgt_depth: torch.Tensor, K_tgt: torch.
         pix, z = project(pts, K_src.to(dt), T_src_tgt.to(dt))      # [B, H*W, 2], [B, H*W]
         grid = normalize_pixels(pix, Hs, Ws)
         inside = (grid.abs() <= 1.0).all(dim=-1) & (z > eps)
+        # torch's CPU grid_sample backward crashes the process (a segfault, measured with torch 2.13) on a
+        # NaN coordinate, e.g. from an infinite depth (sky stored as inf): such pixels are not ``inside``
+        # (NaN compares False) and sample the border instead, with no gradient.  Huge finite coordinates
+        # (points behind the source camera) are fine and left as they are.
+        grid = torch.nan_to_num(grid, nan=2.0)
         warped = F.grid_sample(src_image.to(dt), grid.reshape(B, H, W, 2), mode="bilinear",
                                padding_mode="border", align_corners=True)
     return warped, inside.reshape(B, 1, H, W).to(dt)
