@@ -85,8 +85,12 @@ def test_output_shapes(B, head, scales):
         torch.testing.assert_close(out["depth"][s], 1 / inv)
     assert out["axisangle"].shape == out["translation"].shape == (B, 3)
     assert out["T_src_tgt"].shape == (B, 4, 4) and out["T_cam"].shape == (B, 6, 4, 4)
-    # the near-zero pose head: the untrained net predicts almost no motion (< 10 cm, < 0.1 deg)
-    assert out["translation"].abs().max() < 0.1 and out["axisangle"].abs().max() < 2e-3
+    # the zero pose head: the untrained net predicts exactly no motion, in eval mode too (fresh BatchNorm
+    # statistics made the previous net's "untrained" motion 150 cm / 2.3 deg in eval mode)
+    assert out["translation"].abs().max() == 0 and out["axisangle"].abs().max() == 0
+    model.train()
+    out = model(*make_batch(B))
+    assert out["translation"].abs().max() == 0 and out["axisangle"].abs().max() == 0
 
 
 @pytest.mark.parametrize("h,w", [(64, 100), (72, 96), (48, 64), (32, 64), (64, 32)])
@@ -113,7 +117,8 @@ def test_bad_inputs_are_refused():
 
 @pytest.mark.parametrize("field,value", [("min_depth", 0.0), ("max_depth", 0.05), ("num_layers", 4),
                                          ("stst_heads", 3), ("sam_encoder", "vit_h"), ("focal_ref", -1.0),
-                                         ("pose_translation_scale", 0.0), ("pose_rotation_scale", -1.0),
+                                         ("pose_max_translation", 0.0), ("pose_max_rotation", -1.0),
+                                         ("pose_max_rotation", True), ("pose_input", "flow"),
                                          ("num_frames", 3), ("use_sam", 1), ("depth_head", "dpt"),
                                          ("sam_input_size", 1000), ("sam_input_size", 2048), ("sam_input_size", 48),
                                          ("sam_chunk", -1), ("sam_crop_to_content", 1), ("sam_grad_checkpoint", "yes")])
@@ -126,16 +131,30 @@ def test_config_validation_names_the_field(field, value):
 
 @pytest.fixture(scope="module")
 def trained_step():
-    """One forward/backward of the full model (all switches on) at 64x96, N = 6."""
+    """One forward/backward of the full model (all switches on) at 64x96, N = 6.  The pose head starts at
+    exactly zero (no motion until trained), which blocks the gradient into the layers before it for the
+    first step only; here it holds small weights, as after that step."""
     torch.manual_seed(0)
     torch.set_num_threads(1)
     model = SemiSMD(ModelConfig(**SMALL))
+    with torch.no_grad():
+        model.pose.head[-1].weight.normal_(0, 1e-3)
     model.train()
     images, K, E = make_batch(1, seed=3)
     out = model(images, K, E)
     loss = sum(d.mean() for d in out["depth"]) + out["axisangle"].pow(2).sum() + out["translation"].abs().sum()
     loss.backward()
     return model, out, E
+
+
+def test_the_zero_pose_head_gets_a_gradient_at_the_first_step():
+    """The untrained head outputs exactly zero motion, but its own weights get a gradient, so the first
+    optimiser step starts the pose net learning (an all-zero head whose input were zero would never)."""
+    torch.manual_seed(0)
+    model = SemiSMD(ModelConfig(**SMALL, use_sam=False)).train()
+    out = model(*make_batch(1, seed=3))
+    ((out["translation"] - torch.tensor([1.0, 0.0, 0.0])) ** 2).sum().backward()
+    assert model.pose.head[-1].weight.grad.abs().max() > 0 and model.pose.head[-1].bias.grad.abs().max() > 0
 
 
 def test_every_trainable_parameter_gets_a_gradient(trained_step):
@@ -278,39 +297,37 @@ def test_camera_motion_is_inv_E_P_E(trained_step):
     np.testing.assert_allclose(T[0, :3, 3], out["translation"].detach().double().numpy()[0], atol=1e-7)
 
 
-class _CameraMotionHead(torch.nn.Module):
-    """Stands in for the pose decoder's last conv: every cell of camera n outputs ``out[n]``."""
+class _ConstantHead(torch.nn.Module):
+    """Stands in for the pose head's last layer: every sample's raw output is ``out`` [6]."""
 
-    def __init__(self, out: np.ndarray):
+    def __init__(self, out):
         super().__init__()
-        self.out = torch.from_numpy(out).float()  # [N, 6]
+        self.out = torch.as_tensor(out, dtype=torch.float32)
 
     def forward(self, x):
-        BN, _, h, w = x.shape
-        return self.out.repeat(BN // len(self.out), 1)[:, :, None, None].expand(BN, 6, h, w)
+        return self.out.expand(x.shape[0], 6)
 
 
-@pytest.mark.parametrize("yaw_deg,t", [(0.0, (1.2, -0.3, 0.05)), (3.0, (0.9, 0.1, -0.02))])
-def test_each_camera_sees_the_one_ego_motion(yaw_deg, t):
-    """Make every camera report, in its own frame, the motion that ego motion P implies
-    (numpy: inv(E_n) P E_n); the net must turn them back into P (E_n T_n E_n^-1, averaged), and
-    its per-camera motions must move the static world by P seen from every camera."""
+@pytest.mark.parametrize("raw", [(0.0, 0.0, 0.3, 0.4, -0.1, 0.02), (0.05, -0.02, -0.4, -0.25, 0.3, 0.0)])
+def test_one_ego_motion_moves_every_camera_consistently(raw):
+    """The head's raw output o gives the ego motion P (axis-angle max_rot·tanh(o[:3]), translation
+    max_trans·tanh(o[3:]), written here in numpy), and each camera's motion inv(E_n) P E_n moves
+    the static world by P seen from every camera.  Catches E applied the wrong way round, a camera's
+    motion of another camera's extrinsics, the bound's tanh missing or scaled wrong."""
     torch.manual_seed(0)
     N = 6
     model = SemiSMD(ModelConfig(**SMALL, use_sam=False, use_stst=False)).eval()
+    model.pose.head[-1] = _ConstantHead(raw)
+    o = np.asarray(raw)
+    w = model.cfg.pose_max_rotation * np.tanh(o[:3])
+    t = model.cfg.pose_max_translation * np.tanh(o[3:])
+    angle = np.linalg.norm(w)
+    k = w / angle if angle > 0 else np.zeros(3)
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     P = np.eye(4)
-    P[:3, :3] = _rot("z", math.radians(yaw_deg))
+    P[:3, :3] = np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * Kx @ Kx  # Rodrigues
     P[:3, 3] = t
     E = rig_extrinsics(N)
-    out_cam = np.zeros((N, 6))
-    for n in range(N):
-        Tn = np.linalg.inv(E[n]) @ P @ E[n]
-        angle = math.acos(np.clip((np.trace(Tn[:3, :3]) - 1) / 2, -1, 1))
-        axis = np.array([Tn[2, 1] - Tn[1, 2], Tn[0, 2] - Tn[2, 0], Tn[1, 0] - Tn[0, 1]])
-        aa = axis / (2 * math.sin(angle)) * angle if angle > 1e-9 else np.zeros(3)
-        out_cam[n, :3] = aa / model.cfg.pose_rotation_scale
-        out_cam[n, 3:] = Tn[:3, 3] / model.cfg.pose_translation_scale
-    model.pose.decoder[-1] = _CameraMotionHead(out_cam)
     with torch.no_grad():
         out = model(*make_batch(1, N=N))
     np.testing.assert_allclose(out["T_src_tgt"][0].double().numpy(), P, atol=2e-5)
@@ -318,10 +335,24 @@ def test_each_camera_sees_the_one_ego_motion(yaw_deg, t):
     world = np.random.default_rng(0).uniform(-20, 20, size=(50, 3))  # static points, target ego frame
     world_h = np.c_[world, np.ones(50)].T
     for n in range(N):
-        p_tgt = np.linalg.inv(E[n]) @ world_h  # the points in target camera n
-        p_src = Tc[n] @ p_tgt  # ... in source camera n
-        # seen back in the ego frame: every camera reports the points at P · X
+        p_src = Tc[n] @ np.linalg.inv(E[n]) @ world_h  # the points in target camera n, then source camera n
         np.testing.assert_allclose((E[n] @ p_src)[:3], (P @ world_h)[:3], atol=2e-4)
+
+
+def test_the_predicted_motion_is_bounded_for_any_input():
+    """Whatever the features (a head driven to +-1e6), every component stays within the configured
+    per-frame bounds; an unbounded head once ran to hundreds of metres, where the photometric loss is
+    flat (issue 18).  Catches the bound dropped or applied to one of the two vectors only."""
+    torch.manual_seed(0)
+    model = SemiSMD(ModelConfig(**SMALL, use_sam=False, pose_max_rotation=0.05, pose_max_translation=2.5)).eval()
+    for sign in (1.0, -1.0):
+        with torch.no_grad():
+            model.pose.head[-1].weight.normal_(0, 1e3)
+            model.pose.head[-1].bias.fill_(sign * 1e6)
+            out = model(*make_batch(2, seed=3))
+        assert out["axisangle"].abs().max() <= 0.05 and out["translation"].abs().max() <= 2.5
+        assert out["translation"].abs().max() > 2.4  # saturated: the bound is what holds it
+        assert torch.isfinite(out["T_cam"]).all()
 
 
 # --------------------------------------------------------------------------- ResNet-34
@@ -526,12 +557,56 @@ def test_one_cameras_source_image_reaches_the_pose_net_for_that_camera_only():
     torch.manual_seed(0)
     model = SemiSMD(ModelConfig(**SMALL, use_stst=False, use_sam=False)).eval()
     images, K, E = make_batch(2, seed=5)
-    base = _pose_inputs(model, images, K, E)["decoder"]  # [B*N, L*P, h, w], rows b*N + n
+    base = _pose_inputs(model, images, K, E)["decoder"]  # [B*N, P, h, w], rows b*N + n
     poked = images.clone()
     poked[1, 1, 2] = torch.rand(poked[1, 1, 2].shape, generator=torch.Generator().manual_seed(9))
     after = _pose_inputs(model, poked, K, E)["decoder"]
     changed = [(i // 6, i % 6) for i in range(12) if not torch.equal(base[i], after[i])]
     assert changed == [(1, 2)]
+
+
+def _trained_pose_model(**kw):
+    """A pose net with a non-zero head (as after training), ST and SAM off."""
+    torch.manual_seed(0)
+    model = SemiSMD(ModelConfig(**SMALL, use_stst=False, use_sam=False, **kw)).eval()
+    with torch.no_grad():
+        model.pose.head[-1].weight.normal_(0, 0.05)
+    return model
+
+
+@pytest.mark.parametrize("pose_input", ["features", "pixels"])
+def test_every_camera_reaches_the_one_ego_motion(pose_input):
+    """Changing the frames of any one camera, the front one or any other, changes the predicted ego
+    motion of its sample (and of no other sample).  Catches a rig motion read from one camera (the
+    front's) or a camera dropped from the mean."""
+    model = _trained_pose_model(pose_input=pose_input)
+    images, K, E = make_batch(2, seed=7)
+    with torch.no_grad():
+        base = model(images, K, E)["translation"]
+        for n in range(6):
+            poked = images.clone()
+            poked[1, :, n] = torch.rand(poked[1, :, n].shape, generator=torch.Generator().manual_seed(n))
+            t = model(poked, K, E)["translation"]
+            assert torch.equal(t[0], base[0]), n
+            assert (t[1] - base[1]).abs().max() > 1e-6, f"camera {n}'s frames do not reach the ego motion"
+
+
+def test_cameras_that_disagree_are_combined_not_one_of_them_taken():
+    """The rig's feature that the head decodes is the mean of the six cameras' decoder outputs (captured
+    by hooks), so cameras that see different motion each move it by their share.  Catches a max, a
+    pick of one camera, or a mean over the wrong axis (over the batch)."""
+    model = _trained_pose_model()
+    images, K, E = make_batch(2, seed=8)
+    seen = {}
+    h1 = model.pose.decoder.register_forward_hook(lambda m, i, o: seen.__setitem__("cams", o.detach().clone()))
+    h2 = model.pose.head.register_forward_hook(lambda m, i, o: seen.__setitem__("rig", i[0].detach().clone()))
+    with torch.no_grad():
+        model(images, K, E)
+    h1.remove()
+    h2.remove()
+    per_cam = seen["cams"].mean(dim=(2, 3)).reshape(2, 6, -1)  # [B, N, hidden]
+    assert (per_cam.std(dim=1) > 1e-4).any()  # the cameras do disagree
+    torch.testing.assert_close(seen["rig"], per_cam.mean(dim=1))
 
 
 def test_the_frames_reach_the_pose_net_target_first():

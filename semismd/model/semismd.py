@@ -18,7 +18,7 @@ import torch.nn as nn
 from ..geometry import camera_motion_from_ego, pose_vec_to_mat
 from .adapter import SemanticAdapter
 from .depth_decoder import NUM_SCALES, DepthDecoder, disp_to_depth
-from .pose import PoseNet
+from .pose import POSE_INPUTS, PoseNet
 from .resnet import RESNET34_CHANNELS, ResNet34, load_torchvision_resnet34
 from .sam import MobileSAMEncoder, SemanticEncoder, TinySemanticEncoder
 from .stst import STST
@@ -118,15 +118,18 @@ class ModelConfig:
     warning (timing and shape tests only)."""
     resnet_weights: str | None = None
     """Path of a torchvision resnet34 ImageNet state dict; None: random initialisation."""
-    pose_rotation_scale: float = 0.01
-    """Multiplies the pose decoder's 3 rotation outputs (axis-angle, radians).  The decoder's
-    last conv starts at zero, so the untrained net predicts no motion; the scales set how
-    far one optimiser step moves the prediction."""
-    pose_translation_scale: float = 1.0
-    """Multiplies the pose decoder's 3 translation outputs (metres).  Monodepth2 scales
-    both by 0.01, fine for its unit-free depth; for metric depth at 10 Hz (0.5-2 m per
-    frame) 0.01 needs raw outputs of ~100 and the pose net never gets there in a short
-    run (measured: error stuck at the mean motion, issue 9)."""
+    pose_max_rotation: float = 0.1
+    """Bound of each axis-angle component of the predicted ego motion, radians per frame
+    (``max · tanh``): 0.1 rad = 5.7 deg, beyond any car's yaw between adjacent frames at 10 Hz.  An
+    unbounded output once ran to hundreds of metres, where every pixel leaves the view and the
+    photometric loss is flat (issue 18)."""
+    pose_max_translation: float = 4.0
+    """Bound of each translation component of the predicted ego motion, metres per frame
+    (``max · tanh``): 4 m per frame is 144 km/h at 10 Hz."""
+    pose_input: str = "features"
+    """'features' (the paper's): the pose net reads the depth-enhanced STST features of every level.
+    'pixels': an OPTION THAT CHANGES THE METHOD: a small CNN on each camera's two raw frames
+    (Monodepth2's pose input), with the same camera-aware decoder and one ego motion."""
     pose_channels: int = 64
     """P: channels per level after Convs_d in the pose net."""
 
@@ -172,9 +175,12 @@ class ModelConfig:
                 bad(name, "must be a bool")
         if not isinstance(self.sam_chunk, int) or isinstance(self.sam_chunk, bool) or self.sam_chunk < 0:
             bad("sam_chunk", "must be an integer >= 0 (0 = all images in one call)")
-        for name in ("pose_rotation_scale", "pose_translation_scale"):
-            if not (getattr(self, name) > 0):
-                bad(name, "must be > 0")
+        for name in ("pose_max_rotation", "pose_max_translation"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0):
+                bad(name, "must be a number > 0")
+        if self.pose_input not in POSE_INPUTS:
+            bad("pose_input", f"must be one of {POSE_INPUTS}")
         if self.init_depth is not None and not (self.min_depth < self.init_depth < self.max_depth):
             bad("init_depth", f"must lie strictly between min_depth and max_depth, got {self.init_depth}")
 
@@ -230,7 +236,8 @@ class SemiSMD(nn.Module):
                 nn.init.constant_(conv.bias, math.log(s0 / (1 - s0)))
         self.pose = PoseNet(chans, self.depth_decoder.level_feature_channels if cfg.use_depth_in_pose else None,
                             num_frames=cfg.num_frames, pose_channels=cfg.pose_channels,
-                            rotation_scale=cfg.pose_rotation_scale, translation_scale=cfg.pose_translation_scale)
+                            max_rotation=cfg.pose_max_rotation, max_translation=cfg.pose_max_translation,
+                            pose_input=cfg.pose_input)
 
     def sam_features(self, images: torch.Tensor) -> torch.Tensor:
         """images [M,3,H,W] RGB in [0,1] -> frozen semantic features [M,256,g,g] (g = 64 for
@@ -302,7 +309,8 @@ class SemiSMD(nn.Module):
         extra = {} if seg is None else {"sam": seg.reshape(B, G, N, *seg.shape[1:])}
         if not with_pose:
             return {"disp": disp_out, "depth": depth_out, **extra}
-        axisangle, translation = self.pose(feats, dec_feats if cfg.use_depth_in_pose else None, E, (H, W))
+        axisangle, translation = self.pose(feats, dec_feats if cfg.use_depth_in_pose else None, E, (H, W),
+                                           images=images if cfg.pose_input == "pixels" else None)
         with torch.autocast(device_type=images.device.type, enabled=False):
             axisangle, translation = axisangle.float(), translation.float()
             T_src_tgt = pose_vec_to_mat(axisangle, translation)
