@@ -474,13 +474,16 @@ SEMANTIC_SOURCES = ("image", "features")
 
 
 def balance_losses(losses: Mapping[str, torch.Tensor], weights: Mapping[str, float], anchor: str = "depth",
-                   eps: float = 1e-12) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                   eps: float = 1e-12, magnitudes: Mapping[str, torch.Tensor] | None = None
+                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Balanced total ``L = w_a L_a + sum_i w_i sg(|L_a|) / sg(|L_i|) L_i`` (paper's total loss).
 
     Args:
         losses: name -> scalar loss (only the active ones).  weights: name -> lambda.
         anchor: the name of the anchor loss (the sparse depth loss); when it is not in
             ``losses`` (switched off or skipped) the anchor magnitude is 1.
+        magnitudes: name -> the |L| to balance with instead of this batch's own (e.g. running
+            means, ``LossConfig.balance_momentum``); a name not in it uses its batch value.
     Returns:
         (total scalar, effective multiplier per loss as detached tensors: ``w_a`` for the anchor,
         ``w_i |L_a| / |L_i|`` for the others).  sg = detach: the multipliers carry no gradient.
@@ -488,8 +491,9 @@ def balance_losses(losses: Mapping[str, torch.Tensor], weights: Mapping[str, flo
     missing = [k for k in losses if k not in weights]
     if missing:
         raise ValueError(f"balance_losses: no weight for {missing}")
+    magnitudes = magnitudes or {}
     if anchor in losses:
-        a = losses[anchor].detach().float().abs()
+        a = (magnitudes[anchor] if anchor in magnitudes else losses[anchor]).detach().float().abs()
     else:
         a = None
     total = None
@@ -499,7 +503,7 @@ def balance_losses(losses: Mapping[str, torch.Tensor], weights: Mapping[str, flo
         if name == anchor:
             factor = torch.as_tensor(float(weights[name]), device=v.device)
         else:
-            mag = v.detach().abs().clamp_min(eps)
+            mag = (magnitudes[name] if name in magnitudes else v).detach().float().abs().clamp_min(eps)
             factor = float(weights[name]) * ((a if a is not None else 1.0) / mag)
         term = factor * v
         total = term if total is None else total + term
@@ -523,6 +527,13 @@ class LossConfig:
     weight_reprojection: float = 3.0   # lambda_3
     weight_semantic: float = 3.0       # lambda_4
     balance: bool = True               # False: plain weighted sum (for experiments)
+    balance_momentum: float = 0.0
+    """The magnitudes |L_d| and |L_i| the balance divides by: 0 = each batch's own (the paper's
+    sg(|L|)); m in (0, 1) = running means ``r <- m r + (1 - m) |L|`` over the training steps (the
+    first step starts them at its own values).  At batch size 1 the batch's own ratio swung the
+    photometric multiplier 0.75-8.35 from step to step (issue 18); the constants lambda stay the
+    paper's.  The running means are part of a checkpoint (``SemiSMDLoss.state_dict``); each rank
+    keeps its own (no collective)."""
     l1_weight: float = 0.2             # lambda_l1 of the reprojection loss (weight of L1)
     num_scales: int = 4                # pyramid levels k = 0..K (paper: K = 3) or Monodepth2 heads used
     curvature_steps: int = 3           # T in the paper
@@ -562,6 +573,8 @@ class LossConfig:
             raise ValueError(f"LossConfig.semantic_source must be one of {SEMANTIC_SOURCES}, got {self.semantic_source!r}")
         if not isinstance(self.semantic_every, int) or isinstance(self.semantic_every, bool) or self.semantic_every < 1:
             raise ValueError(f"LossConfig.semantic_every must be an int >= 1, got {self.semantic_every!r}")
+        if isinstance(self.balance_momentum, bool) or not (0.0 <= self.balance_momentum < 1.0):
+            raise ValueError(f"LossConfig.balance_momentum must be in [0, 1), got {self.balance_momentum!r}")
         if self.semantic_scales > self.num_scales:
             raise ValueError(f"LossConfig.semantic_scales ({self.semantic_scales}) > num_scales ({self.num_scales})")
         if not any(self.enabled().values()):
@@ -612,6 +625,27 @@ class SemiSMDLoss:
 
     def __init__(self, cfg: LossConfig | None = None):
         self.cfg = cfg if cfg is not None else LossConfig()
+        self.running: dict[str, torch.Tensor] = {}  # running |L| per loss (balance_momentum > 0)
+
+    def state_dict(self) -> dict[str, float]:
+        """The running magnitudes of the balance (``{name: float}``; empty with balance_momentum 0)."""
+        return {k: float(v) for k, v in self.running.items()}
+
+    def load_state_dict(self, state: Mapping[str, float] | None) -> None:
+        self.running = {k: torch.tensor(float(v)) for k, v in (state or {}).items()}
+
+    def _magnitudes(self, losses: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Update and return the running |L| of the losses computed this step (balance_momentum > 0)."""
+        m = self.cfg.balance_momentum
+        if m == 0.0:
+            return {}
+        out = {}
+        for name, v in losses.items():
+            cur = v.detach().float().abs()
+            prev = self.running.get(name)
+            new = cur if prev is None else m * prev.to(cur.device) + (1.0 - m) * cur
+            self.running[name] = out[name] = new
+        return out
 
     def __call__(self, outputs: Mapping, batch: Mapping, sam_encoder=None, step: int | None = None):
         cfg = self.cfg
@@ -758,10 +792,12 @@ class SemiSMDLoss:
                 losses["semantic"] = sem
 
         weights = cfg.weights()
-        anchor = losses["depth"].detach().float().abs() if "depth" in losses else torch.ones((), device=dev)
+        mags = self._magnitudes(losses) if cfg.balance else {}
+        anchor = (mags.get("depth", losses["depth"]).detach().float().abs() if "depth" in losses
+                  else torch.ones((), device=dev))
         if losses:
             if cfg.balance:
-                total, used = balance_losses(losses, weights, anchor="depth")
+                total, used = balance_losses(losses, weights, anchor="depth", magnitudes=mags)
             else:
                 total = sum(weights[k] * v.float() for k, v in losses.items())
                 used = {k: torch.tensor(weights[k]) for k in losses}

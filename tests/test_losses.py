@@ -247,6 +247,45 @@ def test_balance_anchor_is_one_without_depth():
     assert th.grad.item() == pytest.approx(0.5 / 9.0 * 6.0)
 
 
+def test_running_balance_divides_by_running_means_written_out_in_numpy():
+    """balance_momentum m: the multiplier of term i at step k is lambda_i r_d / r_i with
+    r <- m r + (1 - m) |L| (started at the first step's values), here recomputed in numpy over a
+    sequence whose ratio swings 10x from step to step; m = 0 is the paper's per-batch ratio.  Catches
+    the running means not updated, updated before use with the wrong weight, or the anchor left raw."""
+    seq = [(0.2, 0.05), (0.05, 0.5), (0.3, 0.02), (0.1, 0.2), (0.02, 0.4)]  # (|L_d|, |L_rep|) per step
+    for m in (0.0, 0.9):
+        loss_fn = L.SemiSMDLoss(L.LossConfig(balance_momentum=m))
+        r_d = r_r = None
+        for d, rep in seq:
+            mags = loss_fn._magnitudes({"depth": torch.tensor(d), "reprojection": torch.tensor(rep)})
+            r_d = d if r_d is None else m * r_d + (1 - m) * d
+            r_r = rep if r_r is None else m * r_r + (1 - m) * rep
+            _, used = L.balance_losses({"depth": torch.tensor(d), "reprojection": torch.tensor(rep)},
+                                       {"depth": 0.5, "reprojection": 3.0}, magnitudes=mags)
+            expect = 3.0 * (d / rep if m == 0 else r_d / r_r)
+            assert used["reprojection"].item() == pytest.approx(expect, rel=1e-5), (m, d, rep)
+            assert used["depth"].item() == 0.5
+
+
+def test_running_balance_state_survives_a_resume():
+    """state_dict / load_state_dict: a loss object rebuilt from the saved state gives the next step the
+    same multipliers as the one that went on (a resumed run must not restart its running means)."""
+    steps = [(0.2, 0.05), (0.05, 0.5), (0.3, 0.02)]
+    a = L.SemiSMDLoss(L.LossConfig(balance_momentum=0.95))
+    for d, rep in steps[:2]:
+        a._magnitudes({"depth": torch.tensor(d), "reprojection": torch.tensor(rep)})
+    b = L.SemiSMDLoss(L.LossConfig(balance_momentum=0.95))
+    b.load_state_dict(a.state_dict())
+    assert set(b.state_dict()) == {"depth", "reprojection"}
+    d, rep = steps[2]
+    ma = a._magnitudes({"depth": torch.tensor(d), "reprojection": torch.tensor(rep)})
+    mb = b._magnitudes({"depth": torch.tensor(d), "reprojection": torch.tensor(rep)})
+    for k in ma:
+        assert ma[k].item() == pytest.approx(mb[k].item(), rel=1e-6)
+    with pytest.raises(ValueError, match="balance_momentum"):
+        L.LossConfig(balance_momentum=1.0)
+
+
 # ------------------------------------------------------------------------------ SemiSMDLoss
 def test_semismd_loss_full_terms_gradients_and_semantic_frozen():
     torch.manual_seed(0)
