@@ -69,9 +69,12 @@ from pipeline.train.schedule import build_schedule, set_lr
 from pipeline.train.tracking import Tracker, local_artifact_root, resolve_tracking_uri
 from pipeline.writer import ManifestError, read_manifest, split_member_name
 from semismd.losses import LOSS_NAMES, SemiSMDLoss
+from semismd.metrics import pose_errors
 from semismd.model import SemiSMD, image_size_problem
 
-LOG_KEYS = ("total",) + LOSS_NAMES + tuple(f"weight/{n}" for n in LOSS_NAMES)
+# pose/*: the predicted ego motion against the batch's odometry (training pairs, train mode)
+POSE_KEYS = ("pose/trans_err_m", "pose/rot_err_deg")
+LOG_KEYS = ("total",) + LOSS_NAMES + tuple(f"weight/{n}" for n in LOSS_NAMES) + POSE_KEYS
 # Config keys that say how a launch starts, not what the run is: not MLflow params, never "changed".
 LAUNCH_KEYS = ("checkpoint.resume", "checkpoint.fork")
 
@@ -509,6 +512,16 @@ class _Window:
                 self.counts[i] += ok.to(self.counts)
 
 
+def _pose_terms(outputs: dict, batch: dict) -> dict:
+    """The batch's mean ego-motion error (metres, degrees) against its odometry, detached, on the device."""
+    T_pred = outputs.get("T_src_tgt")
+    if T_pred is None:
+        return {}
+    T = batch["T_world_ego"].double()
+    err = pose_errors(T_pred.detach().double(), torch.linalg.inv(T[:, 1]) @ T[:, 0])
+    return {k: err[k.split("/")[1]].mean() for k in POSE_KEYS}
+
+
 class Training:
     """One training run: its state (model, optimizer, loaders, tracker, step counters), the train step
     and the periodic actions.  Built by ``_setup``; ``fit`` is the loop.  Methods that say "collective"
@@ -539,6 +552,8 @@ class Training:
         self.max_norm = cfg.optim.max_grad_norm if cfg.optim.max_grad_norm > 0 else float("inf")
         self.params = [p for p in model.parameters() if p.requires_grad]
         self.window = _Window(self.device)
+        # [translation m, rotation deg, micro-batches] summed since the last evaluation (training pairs)
+        self.pose_since_eval = torch.zeros(3, dtype=torch.float64, device=self.device)
         self.last_saved = state.step if plan.resume_from is not None else None
         self.run_t0, self.run_step0 = time.perf_counter(), state.step
         self.range_checked = False
@@ -635,6 +650,11 @@ class Training:
                 outputs = self.model(batch["images"], batch["K"], batch["E"])
                 with self.acc.autocast():
                     total, terms = self.loss_fn(outputs, batch, self.sam, step=step)
+                pose_terms = _pose_terms(outputs, batch)
+                if pose_terms:
+                    terms = {**terms, **pose_terms}
+                    self.pose_since_eval += torch.stack([pose_terms[k].to(self.pose_since_eval) for k in POSE_KEYS]
+                                                        + [self.pose_since_eval.new_ones(())])
                 finite = torch.isfinite(total.detach())
                 nonfinite += (~finite).double()
                 loss_sum += torch.where(finite, total.detach().double(), 0.0)
@@ -764,10 +784,19 @@ class Training:
         res = evaluate(self.core, self.val_loader, acc, EvalSpec.from_config(cfg), step=step,
                        vis_dir=self.run_dir / "vis", autocast=acc.autocast, progress=cfg.train.progress_bar)
         self.result.eval_metrics = res.metrics
+        pose = self.pose_since_eval
+        if self.world > 1:
+            pose = acc.reduce(pose, reduction="sum")
+        t_m, r_deg, n = pose.tolist()
+        self.pose_since_eval = torch.zeros_like(self.pose_since_eval)
+        train_pose = ({"trans_err_m": t_m / n, "rot_err_deg": r_deg / n, "batches": int(n)} if n else None)
         if acc.is_main_process:
             self.console.line(res.summary())
+            if train_pose:
+                self.console.line(f"pose on the training pairs since the last evaluation ({int(n)} batches, train "
+                                  f"mode): translation {t_m / n:.4f} m, rotation {r_deg / n:.4f} deg")
             publish(res, self.run_dir / "eval" / f"step-{step:08d}", self.tracker,
-                    extra={"train_minutes": self.state.train_seconds / 60.0})
+                    extra={"train_minutes": self.state.train_seconds / 60.0, "train_pose": train_pose})
         return res
 
     def _save(self, step: int) -> None:
@@ -775,6 +804,7 @@ class Training:
         train_state = self.state.to_dict()
         train_state["seed"] = self.cfg.train.seed
         train_state["steps_per_epoch"] = self.steps_per_epoch
+        train_state["loss_balance"] = self.loss_fn.state_dict()  # running magnitudes (loss.balance_momentum)
         path = self.ckpt.save(step, train_state, self.config_yaml)
         self.last_saved = step
         self.tracker.flush()
@@ -895,9 +925,11 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
     core = acc.unwrap_model(model, keep_torch_compile=False)  # evaluation runs the plain module
     ckpt = CheckpointManager(plan.run_dir / "checkpoints", acc, keep_last=cfg.checkpoint.keep_last)
     state = TrainState()
+    loss_fn = SemiSMDLoss(cfg.loss)
     if plan.resume_from is not None:
         loaded = ckpt.load(plan.resume_from)
         state.update(loaded)
+        loss_fn.load_state_dict(loaded.get("loss_balance"))
         if main:
             print(f"resumed from {plan.resume_from} at step {state.step} (epoch {state.epoch})", flush=True)
             if loaded.get("steps_per_epoch") not in (None, steps_per_epoch):
@@ -909,7 +941,7 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
                          mlflow_run_id=None, tracking_uri=tracking_uri, resumed_from=plan.resume_from)
     return Training(cfg=cfg, acc=acc, stop=stop, plan=plan, train_loader=train_loader, val_loader=val_loader,
                     steps_per_epoch=steps_per_epoch, total_steps=total_steps, stop_step=stop_step, schedule=schedule,
-                    model=model, core=core, optimizer=optimizer, loss_fn=SemiSMDLoss(cfg.loss),
+                    model=model, core=core, optimizer=optimizer, loss_fn=loss_fn,
                     sam=core.sam_features if (cfg.loss.use_semantic and cfg.model.use_sam) else None,
                     ckpt=ckpt, tracker=tracker, state=state, result=result)
 
