@@ -1,0 +1,253 @@
+"""The learning benchmark: does training produce a good metric-depth model, and how fast?
+
+``jobs/benchmark_learning.py`` parses the command line and calls :func:`main`.  It builds (or reuses)
+synthetic training shards and validation shards of a *different seed* (other worlds, never seen in
+training; they carry the exact dense depth), trains each variant of the synthetic recipe as shipped
+(``jobs/configs/synthetic.yaml``; a variant only flips switches) for the same wall-clock budget of
+training (evaluation time is not counted), evaluates at fixed intervals of that clock, and prints and
+plots, against minutes and steps: validation AbsRel and δ<1.25 against the exact dense depth (every
+non-sky pixel: the referee) and against the LiDAR (what a real dataset can measure), and the
+ego-motion error (cm and degrees per frame) on the validation pairs and on the training pairs (the
+trainer's running mean since the previous evaluation).  ``jobs/train_synthetic.py`` with the same
+shards and ``--train.max_minutes`` learns the same: this module only calls the trainer.
+
+Variants: ``full``, ``no_stst``, ``no_sam``, ``no_dm``, ``no_curvature``, ``no_depth``, ``depth_only``
+(the sparse depth loss alone), any named ablation of ``jobs/configs/ablations/`` (e.g. ``t3-1``), and
+``NAME=key=value;key=value`` for an ad-hoc variant (``lr2e4=optim.lr=2e-4``).
+
+JSON: ``{"config": {...}, "variants": {name: {"overrides": [...], "steps": ..., "points": [{"minutes",
+"step", "abs_rel", "a1" (LiDAR), "dense_abs_rel", "dense_a1" (exact dense depth), "trans_cm",
+"rot_deg" (validation pairs), "train_trans_cm", "train_rot_deg" (training pairs, None at step 0),
+"cameras": {cam: dense AbsRel}}, ...]}}}``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+RECIPE = REPO_ROOT / "jobs" / "configs" / "synthetic.yaml"
+
+# The variants of issues 9 and 18 (the paper's Tables III/IV switches, one at a time from the full model).
+VARIANTS = {
+    "full": [],
+    "no_stst": ["--set", "model.use_stst=false"],
+    "no_sam": ["--set", "model.use_sam=false", "--set", "loss.use_semantic=false"],
+    "no_dm": ["--set", "model.use_depth_in_pose=false"],
+    "no_curvature": ["--set", "loss.use_curvature=false"],
+    "no_depth": ["--set", "loss.use_depth=false"],
+    "depth_only": ["--set", "loss.use_curvature=false", "--set", "loss.use_reprojection=false",
+                   "--set", "loss.use_semantic=false"],
+}
+
+
+def variant_overrides(spec: str) -> tuple[str, list[str]]:
+    """A --variants entry -> (name, override tokens)."""
+    if "=" in spec:
+        name, _, body = spec.partition("=")
+        tokens = []
+        for kv in filter(None, body.split(";")):
+            tokens += ["--set", kv]
+        return name, tokens
+    if spec in VARIANTS:
+        return spec, list(VARIANTS[spec])
+    from pipeline.train.config import load_ablations
+
+    if spec in load_ablations():
+        return spec, ["--ablation", spec]
+    raise SystemExit(f"benchmark_learning: unknown variant {spec!r} (known: {', '.join(VARIANTS)}, the names in "
+                     f"jobs/configs/ablations/, or NAME=key=value;key=value)")
+
+
+def build_world(out: Path, split: str, scenes: int, frames: int, height: int, width: int, seed: int,
+                per_shard: int, workers: int) -> None:
+    """Shards of the synthetic world at ``out`` (kept when a complete set with these arguments is there).
+    Validation worlds carry the exact dense depth (the default for split val)."""
+    from pipeline.sources.synthetic import SyntheticWorld
+    from pipeline.writer import write_shards
+
+    world = SyntheticWorld(scenes, frames, height, width, seed=seed, split=split)
+    t0 = time.perf_counter()
+    manifest = write_shards(world, out, samples_per_shard=per_shard, workers=workers, progress=False)
+    print(f"{split} shards: {out} ({manifest['total_samples']} samples, seed {seed}; "
+          f"{time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+def read_points(run_dir: Path) -> list[dict]:
+    """The evaluation points the trainer wrote to <run>/eval/step-*.json, in step order."""
+    points = []
+    for path in sorted((run_dir / "eval").glob("step-*.json")):
+        d = json.loads(path.read_text())
+        m = d["metrics"]
+        dense = "val_dense/all/abs_rel" in m
+        pre = "val_dense" if dense else "val"
+        cams = sorted({k.split("/")[1] for k in m if k.startswith(pre + "/") and k.endswith("/abs_rel")} - {"all"})
+        tp = d.get("train_pose") or {}
+        points.append({
+            "minutes": float(d.get("train_minutes", float("nan"))),
+            "step": int(d["step"]),
+            "abs_rel": m["val/all/abs_rel"],
+            "a1": m["val/all/a1"],
+            "dense_abs_rel": m.get("val_dense/all/abs_rel"),
+            "dense_a1": m.get("val_dense/all/a1"),
+            "trans_cm": 100.0 * m["val/pose/trans_err_m"],
+            "rot_deg": m["val/pose/rot_err_deg"],
+            "train_trans_cm": 100.0 * tp["trans_err_m"] if tp else None,
+            "train_rot_deg": tp.get("rot_err_deg"),
+            "cameras": {c: m[f"{pre}/{c}/abs_rel"] for c in cams},
+        })
+    return points
+
+
+PLOTTED = [("dense_abs_rel", "AbsRel, exact dense depth (val)"), ("dense_a1", "δ<1.25, exact dense depth (val)"),
+           ("abs_rel", "AbsRel, LiDAR (val)"), ("trans_cm", "translation error, cm/frame"),
+           ("rot_deg", "rotation error, °/frame")]
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, len(PLOTTED), figsize=(4.2 * len(PLOTTED), 8), squeeze=False)
+    for row, x in enumerate(("minutes", "step")):
+        for col, (k, title) in enumerate(PLOTTED):
+            ax = axes[row][col]
+            for i, (name, v) in enumerate(result["variants"].items()):
+                pts = [p for p in v["points"] if p.get(k) is not None]
+                line, = ax.plot([p[x] for p in pts], [p[k] for p in pts], marker="o", ms=3, label=name)
+                if k in ("trans_cm", "rot_deg"):  # the training pairs' error, dashed, same colour
+                    tk = "train_" + k
+                    tp = [p for p in v["points"] if p.get(tk) is not None]
+                    ax.plot([p[x] for p in tp], [p[tk] for p in tp], ls="--", color=line.get_color(), lw=1)
+            ax.set_xlabel("training minutes" if x == "minutes" else "step")
+            ax.set_title(title + (" (dashed: training pairs)" if k in ("trans_cm", "rot_deg") else ""), fontsize=9)
+            ax.grid(alpha=0.3)
+            if k in ("abs_rel", "dense_abs_rel", "trans_cm", "rot_deg"):
+                ax.set_yscale("log")
+    axes[0][0].legend(fontsize=8)
+    c = result["config"]
+    fig.suptitle(f"Learning benchmark, synthetic world {c['height']}×{c['width']}: {c['train_pairs']} training pairs "
+                 f"(seed {c['train_seed']}), {c['val_pairs']} held-out validation pairs (seed {c['val_seed']}), "
+                 f"{c['minutes']:g} min of training per variant, D_max 80 m")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _f(v, fmt: str) -> str:
+    return format(v, fmt) if v is not None else "–"
+
+
+def table(result: dict) -> str:
+    head = (f"{'variant':<16} {'steps':>6} {'dense AbsRel':>12} {'dense δ<1.25':>12} {'LiDAR AbsRel':>12} "
+            f"{'LiDAR δ<1.25':>12} {'val t cm':>8} {'train t cm':>10} {'val r °':>7} {'best dense':>10}")
+    lines = [head, "-" * len(head)]
+    first = True
+    for name, v in result["variants"].items():
+        pts = v["points"]
+        if not pts:
+            lines.append(f"{name:<16} (no evaluation)")
+            continue
+        if first and pts[0]["step"] == 0:
+            p0 = pts[0]
+            lines.append(f"{'untrained':<16} {0:>6d} {_f(p0['dense_abs_rel'], '12.3f')} {_f(p0['dense_a1'], '12.3f')} "
+                         f"{p0['abs_rel']:>12.3f} {p0['a1']:>12.3f} {p0['trans_cm']:>8.1f} {'':>10} "
+                         f"{p0['rot_deg']:>7.3f}")
+            first = False
+        last = pts[-1]
+        dense = [p["dense_abs_rel"] for p in pts if p.get("dense_abs_rel") is not None]
+        lines.append(f"{name:<16} {last['step']:>6d} {_f(last['dense_abs_rel'], '12.3f')} {_f(last['dense_a1'], '12.3f')} "
+                     f"{last['abs_rel']:>12.3f} {last['a1']:>12.3f} {last['trans_cm']:>8.1f} "
+                     f"{_f(last['train_trans_cm'], '10.1f')} {last['rot_deg']:>7.3f} "
+                     f"{_f(min(dense) if dense else None, '10.3f')}")
+    return "\n".join(lines)
+
+
+def parser(doc: str = __doc__) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0], allow_abbrev=False)
+    p.add_argument("--minutes", type=float, default=30.0, help="training wall-clock budget per variant")
+    p.add_argument("--eval-minutes", type=float, default=None,
+                   help="evaluate every this many training minutes (default: budget / 10)")
+    p.add_argument("--height", type=int, default=64)
+    p.add_argument("--width", type=int, default=96)
+    p.add_argument("--train-seed", type=int, default=0)
+    p.add_argument("--val-seed", type=int, default=1)
+    p.add_argument("--train-scenes", type=int, default=64, help="training worlds (default 64 x 16 frames = 1,024 pairs)")
+    p.add_argument("--train-frames", type=int, default=16)
+    p.add_argument("--val-scenes", type=int, default=4)
+    p.add_argument("--val-frames", type=int, default=8)
+    p.add_argument("--variants", default="full,depth_only,no_stst,no_sam,no_dm,no_curvature")
+    p.add_argument("--threads", type=int, default=2, help="torch threads for training (the machine's cores)")
+    p.add_argument("--shards-dir", default=str(REPO_ROOT / "bench" / "learning-shards"))
+    p.add_argument("--runs-dir", default=str(REPO_ROOT / "bench" / "learning-runs"))
+    p.add_argument("--json", default=str(REPO_ROOT / "bench" / "learning.json"))
+    p.add_argument("--plot", default=None, help="PNG path (default: next to --json)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra config override for every variant (repeatable)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+
+    import torch
+
+    from pipeline.train.config import ConfigError, load_config
+    from pipeline.train.trainer import run
+
+    for x in ("height", "width"):
+        if getattr(args, x) % 32:
+            print(f"benchmark_learning: --{x} {getattr(args, x)} must be a multiple of 32", file=sys.stderr)
+            return 2
+    torch.set_num_threads(args.threads)
+    variants = [variant_overrides(v.strip()) for v in args.variants.split(",") if v.strip()]
+    size = f"{args.height}x{args.width}"
+    shards = (Path(args.shards_dir) / f"{size}-train{args.train_seed}x{args.train_scenes}x{args.train_frames}"
+              f"-val{args.val_seed}x{args.val_scenes}x{args.val_frames}")
+    build_world(shards / "train", "train", args.train_scenes, args.train_frames, args.height, args.width,
+                args.train_seed, 16, 2)
+    build_world(shards / "val", "val", args.val_scenes, args.val_frames, args.height, args.width, args.val_seed, 4, 2)
+    eval_minutes = args.eval_minutes or args.minutes / 10
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    result = {"config": {"minutes": args.minutes, "eval_minutes": eval_minutes, "height": args.height,
+                         "width": args.width, "train_seed": args.train_seed, "val_seed": args.val_seed,
+                         "train_pairs": args.train_scenes * args.train_frames,
+                         "val_pairs": args.val_scenes * args.val_frames, "threads": args.threads,
+                         "recipe": str(RECIPE.relative_to(REPO_ROOT)), "extra": args.set, "started": stamp},
+              "variants": {}}
+    json_path = Path(args.json)
+    plot_path = Path(args.plot) if args.plot else json_path.with_suffix(".png")
+    for name, over in variants:
+        extra = [tok for kv in args.set for tok in ("--set", kv)]
+        tokens = ["--data.shards", str(shards), "--runs_dir", args.runs_dir, "--run", f"{stamp}-{name}",
+                  # a time budget, not an epoch count: the schedule spans the run the budget allows
+                  "--set", f"train.max_minutes={args.minutes}", "--set", f"eval.every_minutes={eval_minutes}",
+                  "--set", "eval.every_steps=0", "--set", "eval.at_start=true", "--set", "checkpoint.every_steps=0",
+                  "--set", "eval.num_vis=1",
+                  "--set", "train.progress_bar=false", *over, *extra]
+        try:
+            cfg = load_config(RECIPE, tokens)
+        except ConfigError as e:
+            print(f"benchmark_learning: variant {name}: config error: {e}", file=sys.stderr)
+            return 2
+        print(f"\n=== variant {name}: {' '.join(over) or '(the recipe as shipped)'}", flush=True)
+        res = run(cfg)
+        result["variants"][name] = {"overrides": over, "steps": res.step, "run_dir": str(res.run_dir),
+                                    "points": read_points(Path(res.run_dir))}
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = json_path.with_name(json_path.name + ".tmp")
+        tmp.write_text(json.dumps(result, indent=1))
+        os.replace(tmp, json_path)
+        plot(result, plot_path)
+    print("\n" + table(result))
+    print(f"\nwrote {json_path} and {plot_path}")
+    return 0

@@ -1,0 +1,170 @@
+"""The pose network on its own (issue 18): can it learn the ego motion when the depth is exact?
+
+Training pairs of the synthetic world (seed ``train_seed``) and validation pairs of another seed are
+rendered in memory with their exact dense depth.  The model of the synthetic recipe is trained with
+ONE of two losses, every parameter free (the pose net reads the encoder's, STST's and depth
+decoder's features, so they learn with it):
+
+* ``photometric``: the paper's reprojection loss with the EXACT target depth in the warp (only the
+  motion is predicted): what self-supervision asks of the pose net;
+* ``supervised``: L1 between the predicted and the true ego motion (axis-angle radians and metres):
+  a diagnostic of capacity, no photometry.
+
+Reported every ``eval_every`` steps: the translation (cm/frame) and rotation (°/frame) error on a
+fixed probe of training pairs and on the validation pairs, in eval mode, beside the two
+predictors a learner must beat: always the training pairs' mean motion, and no motion.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipeline.loader import collate
+from pipeline.sources.synthetic import SyntheticWorld
+from semismd.geometry import matrix_to_axis_angle, pose_vec_to_mat
+from semismd.losses import SemiSMDLoss, LossConfig
+from semismd.metrics import pose_errors
+from semismd.model import ModelConfig, SemiSMD
+
+LOSSES = ("photometric", "supervised")
+
+
+@dataclass
+class PoseAloneConfig:
+    height: int = 64
+    width: int = 96
+    train_scenes: int = 16
+    train_frames: int = 16
+    val_scenes: int = 4
+    val_frames: int = 8
+    train_seed: int = 0
+    val_seed: int = 1
+    steps: int = 300
+    batch_size: int = 2
+    lr: float = 5e-4
+    loss: str = "photometric"
+    eval_every: int = 50
+    probe_pairs: int = 32
+    seed: int = 0
+    model: dict = field(default_factory=dict)
+
+
+def render_pairs(scenes: int, frames: int, h: int, w: int, seed: int, split: str) -> list:
+    world = SyntheticWorld(scenes, frames, h, w, seed=seed, split=split, dense_depth=True)
+    return [world.build(s) for s in world.specs()]
+
+
+def true_motion(batch: dict) -> torch.Tensor:
+    """T_src_tgt [B,4,4] float64 from the batch's odometry: inv(T_world_ego[:,1]) @ T_world_ego[:,0]."""
+    T = batch["T_world_ego"].double()
+    return torch.linalg.inv(T[:, 1]) @ T[:, 0]
+
+
+def exact_depth(batch: dict, max_depth: float) -> torch.Tensor:
+    """The dense truth [B,G,N,1,H,W] metres, sky (0 = none) set to ``max_depth`` (masked by the loss anyway)."""
+    d = batch["dense"].float()
+    return torch.where(d > 0, d, torch.full_like(d, max_depth))
+
+
+def _errors(model: SemiSMD, batches: list[dict]) -> tuple[float, float]:
+    model.eval()
+    t, r = [], []
+    with torch.no_grad():
+        for b in batches:
+            out = model(b["images"], b["K"], b["E"])
+            e = pose_errors(out["T_src_tgt"].double(), true_motion(b))
+            t.append(e["trans_err_m"])
+            r.append(e["rot_err_deg"])
+    model.train()
+    return 100.0 * float(torch.cat(t).mean()), float(torch.cat(r).mean())
+
+
+def _baseline(batches: list[dict], T_const: torch.Tensor) -> tuple[float, float]:
+    t, r = [], []
+    for b in batches:
+        T = true_motion(b)
+        e = pose_errors(T_const.expand_as(T), T)
+        t.append(e["trans_err_m"])
+        r.append(e["rot_err_deg"])
+    return 100.0 * float(torch.cat(t).mean()), float(torch.cat(r).mean())
+
+
+def run(cfg: PoseAloneConfig, log=print) -> dict:
+    if cfg.loss not in LOSSES:
+        raise ValueError(f"pose_alone: loss must be one of {LOSSES}, got {cfg.loss!r}")
+    torch.manual_seed(cfg.seed)
+    t0 = time.perf_counter()
+    train = render_pairs(cfg.train_scenes, cfg.train_frames, cfg.height, cfg.width, cfg.train_seed, "train")
+    val = render_pairs(cfg.val_scenes, cfg.val_frames, cfg.height, cfg.width, cfg.val_seed, "val")
+    log(f"rendered {len(train)} training and {len(val)} validation pairs in {time.perf_counter() - t0:.0f} s")
+    probe = [collate(train[i:i + 8]) for i in range(0, min(cfg.probe_pairs, len(train)), 8)]
+    val_b = [collate(val[i:i + 8]) for i in range(0, len(val), 8)]
+    # the constant predictors: the training pairs' mean motion (as a matrix from the mean vectors), none
+    all_T = torch.cat([true_motion(collate(train[i:i + 32])) for i in range(0, len(train), 32)])
+    mean_T = pose_vec_to_mat(matrix_to_axis_angle(all_T[:, :3, :3]).mean(0, keepdim=True),
+                             all_T[:, :3, 3].mean(0, keepdim=True)).double()
+    eye = torch.eye(4, dtype=torch.float64)[None]
+    baselines = {"mean": {"train": _baseline(probe, mean_T), "val": _baseline(val_b, mean_T)},
+                 "zero": {"train": _baseline(probe, eye), "val": _baseline(val_b, eye)}}
+    mcfg = ModelConfig(**cfg.model)
+    model = SemiSMD(mcfg)
+    model.train()
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
+    loss_fn = SemiSMDLoss(LossConfig(use_depth=False, use_curvature=False, use_semantic=False, balance=False))
+    rng = np.random.default_rng(cfg.seed)
+    points = []
+
+    def record(step: int, seconds: float) -> None:
+        tr, vr = _errors(model, probe), _errors(model, val_b)
+        points.append({"step": step, "seconds": seconds, "train_trans_cm": tr[0], "train_rot_deg": tr[1],
+                       "val_trans_cm": vr[0], "val_rot_deg": vr[1]})
+        log(f"step {step:5d}  train {tr[0]:7.1f} cm {tr[1]:6.3f} deg   val {vr[0]:7.1f} cm {vr[1]:6.3f} deg")
+
+    record(0, 0.0)
+    clock = 0.0
+    for step in range(1, cfg.steps + 1):
+        t = time.perf_counter()
+        idx = rng.choice(len(train), size=cfg.batch_size, replace=False)
+        batch = collate([train[i] for i in idx])
+        out = model(batch["images"], batch["K"], batch["E"])
+        if cfg.loss == "photometric":
+            d = exact_depth(batch, mcfg.max_depth)
+            total, _ = loss_fn({"depth": [d], "T_cam": out["T_cam"]}, batch)
+        else:
+            T = true_motion(batch).float()
+            total = ((out["axisangle"] - matrix_to_axis_angle(T[:, :3, :3])).abs().sum(-1)
+                     + (out["translation"] - T[:, :3, 3]).abs().sum(-1)).mean()
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        opt.step()
+        clock += time.perf_counter() - t
+        if step % cfg.eval_every == 0 or step == cfg.steps:
+            record(step, clock)
+    return {"config": cfg.__dict__, "baselines": baselines, "points": points}
+
+
+def table(result: dict) -> str:
+    b = result["baselines"]
+    lines = [f"{'':<22} {'train cm':>9} {'train °':>8} {'val cm':>8} {'val °':>7}"]
+    for name, key in (("predict the mean", "mean"), ("predict no motion", "zero")):
+        lines.append(f"{name:<22} {b[key]['train'][0]:9.1f} {b[key]['train'][1]:8.3f} "
+                     f"{b[key]['val'][0]:8.1f} {b[key]['val'][1]:7.3f}")
+    for p in result["points"]:
+        lines.append(f"{'step ' + str(p['step']):<22} {p['train_trans_cm']:9.1f} {p['train_rot_deg']:8.3f} "
+                     f"{p['val_trans_cm']:8.1f} {p['val_rot_deg']:7.3f}")
+    return "\n".join(lines)
+
+
+def write_json(result: dict, path: str | os.PathLike) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, path)
