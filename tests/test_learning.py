@@ -105,27 +105,35 @@ def test_a_longer_run_learns_depth_and_ego_motion(worlds, tmp_path):
 
 def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_modules_are_absent(tmp_path, capsys):
     """A few steps of two variants: the JSON holds one curve per variant, each with the untrained
-    point (step 0) and a later one, its metrics equal to the trainer's evaluation files; the SAM-off
-    variant's checkpoint has no adapter or SAM weights (a switched-off module has no parameters)."""
+    point (step 0) and a later one, its metrics (LiDAR and dense, validation and training-pair pose)
+    equal to the trainer's evaluation files; the SAM-off variant's checkpoint has no adapter or SAM
+    weights (a switched-off module has no parameters); depth_only switches the other losses off."""
     sys.path.insert(0, str(REPO / "jobs"))
     import benchmark_learning
 
     out = tmp_path / "learning.json"
     rc = benchmark_learning.main([
         "--minutes", "0.05", "--eval-minutes", "1", "--train-scenes", "1", "--train-frames", "2", "--val-scenes",
-        "1", "--val-frames", "2", "--variants", "full,no_sam", "--threads", "1", "--shards-dir",
+        "1", "--val-frames", "2", "--variants", "depth_only,no_sam", "--threads", "1", "--shards-dir",
         str(tmp_path / "shards"), "--runs-dir", str(tmp_path / "runs"), "--json", str(out),
         "--set", "tracking.enabled=false", "--set", "data.num_workers=0", "--set", "data.val_num_workers=0"])
     assert rc == 0
     res = json.loads(out.read_text())
-    assert list(res["variants"]) == ["full", "no_sam"] and out.with_suffix(".png").exists()
+    assert list(res["variants"]) == ["depth_only", "no_sam"] and out.with_suffix(".png").exists()
     for name, v in res["variants"].items():
         pts = v["points"]
         assert pts[0]["step"] == 0 and pts[-1]["step"] == v["steps"] > 0, (name, pts)
         files = sorted((Path(v["run_dir"]) / "eval").glob("step-*.json"))
         last = json.loads(files[-1].read_text())["metrics"]
         assert pts[-1]["abs_rel"] == last["val/all/abs_rel"]
+        # the validation worlds carry the exact depth: dense metrics beside the LiDAR ones
+        assert pts[-1]["dense_abs_rel"] == last["val_dense/all/abs_rel"] != last["val/all/abs_rel"]
+        assert pts[-1]["dense_a1"] == last["val_dense/all/a1"]
         assert pts[-1]["trans_cm"] == pytest.approx(100 * last["val/pose/trans_err_m"])
+        # the training pairs' pose error: none before the first step, the trainer's mean after
+        train_pose = json.loads(files[-1].read_text())["train_pose"]
+        assert pts[0]["train_trans_cm"] is None and pts[-1]["train_trans_cm"] == pytest.approx(
+            100 * train_pose["trans_err_m"]) and train_pose["batches"] == v["steps"]
         ckpt = sorted((Path(v["run_dir"]) / "checkpoints").glob("step-*"))[-1]
         weights = next(p for p in ckpt.rglob("*") if p.suffix in (".safetensors", ".bin", ".pt") and "model" in p.name)
         if weights.suffix == ".safetensors":
@@ -135,8 +143,11 @@ def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_module
         else:
             keys = set(torch.load(weights, map_location="cpu", weights_only=True))
         has_adapter = any(k.startswith(("adapter.", "sam.")) for k in keys)
-        assert has_adapter == (name == "full"), (name, sorted(keys)[:5])
-    assert "no_sam" in capsys.readouterr().out
+        assert has_adapter == (name != "no_sam"), (name, sorted(keys)[:5])
+        config = (Path(v["run_dir"]) / "config.yaml").read_text()
+        assert ("use_reprojection: false" in config) == (name == "depth_only"), name
+    printed = capsys.readouterr().out
+    assert "no_sam" in printed and "dense AbsRel" in printed
 
 
 # Bounds from the measured values (docstrings) with a margin for the run-to-run swing: AbsRel about
