@@ -15,7 +15,7 @@ Per frame (a shard sample's key, or the --images folder's name), in ``--out/<key
 
 With shards the images are the shards' (the network's size); with --images they are resized to
 --size for the network and the depth pictures are resized back to the input size.  The folder
-layout of --images (six images and calibration.json) is in the README.  Only the depth path of
+layout of --images (six images and calibration.json) is in docs/evaluation.md.  Only the depth path of
 the network runs (no pose head, no losses, torch.inference_mode).  Bad input (unknown run, no
 complete checkpoint, shards of another dataset, camera ring or depth range, a bad calibration)
 is refused before anything is written (exit 2); each frame's folder appears whole or not at all.

@@ -359,7 +359,7 @@ def table3(runs, paper) -> Table:
 def table4(runs, paper) -> Table:
     t = _ablation("table4", runs, paper)
     t.notes.append("With L_d off this project's loss balance has no anchor (the weights become 1), so a row "
-                   "without L_d is not the paper's row ⑤ (see the README's decisions).")
+                   "without L_d is not the paper's row ⑤ (see docs/decisions.md).")
     return t
 
 

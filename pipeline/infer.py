@@ -11,7 +11,7 @@
 * ``write_ply``: binary little-endian PLY (x, y, z float32 metres; red, green, blue uchar;
   camera uchar = index in the ring) through ``plyfile``, atomically.
 * ``read_image_folder``: the ``--images DIR`` input (six camera images plus ``calibration.json``,
-  format in the README and ``CALIBRATION_FORMAT``).
+  format in docs/evaluation.md, "Looking at predictions", and ``CALIBRATION_FORMAT``).
 """
 from __future__ import annotations
 
@@ -160,8 +160,8 @@ def read_image_folder(folder: str | os.PathLike, cameras: list[str], dataset: st
     folder = Path(folder)
     cal_path = folder / CALIBRATION_FILE
     if not cal_path.is_file():
-        raise InferInputError(f"--images {str(folder)!r}: no {CALIBRATION_FILE} (format: see the README, "
-                              f"\"Inference on your own images\")")
+        raise InferInputError(f"--images {str(folder)!r}: no {CALIBRATION_FILE} (format: docs/evaluation.md, "
+                              f"\"Looking at predictions\")")
     try:
         cal = json.loads(cal_path.read_text())
     except ValueError as e:

@@ -22,6 +22,7 @@ import torch
 import yaml
 
 from pipeline.train.config import load_config
+from shared_data import require
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_TEX = Path(__file__).resolve().parents[2] / "shared" / "docs" / "paper" / "semi-smd.tex"
@@ -225,6 +226,7 @@ def test_metric_history_keeps_one_value_per_step_the_latest(store):
 
 def test_paper_numbers_file_matches_the_latex_tables():
     """Spot checks of the transcription against ../shared/docs/paper/semi-smd.tex itself."""
+    require(PAPER_TEX)
     tex = PAPER_TEX.read_text()
     paper = yaml.safe_load((REPO / "pipeline" / "paper_results.yaml").read_text())["tables"]
     def nums(s: str) -> list[float]:

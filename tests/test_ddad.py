@@ -24,10 +24,12 @@ from pipeline.imageops import MissingInputError
 from pipeline.schema import CAMERA_RINGS, decode_sample, optical_axis_yaw
 from pipeline.sources.ddad import CROP_HW, DDADFormatError, DDADSource, parse_timestamp_us, pose_matrix
 from pipeline.writer import iter_shard_samples, read_manifest, verify
+from shared_data import needs
 
 REPO = Path(__file__).resolve().parents[1]
 DDAD_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "ddad_dgp"
 SCENE02 = DDAD_ROOT / "scene_02"
+pytestmark = needs(DDAD_ROOT)
 RING = CAMERA_RINGS["ddad"]
 
 

@@ -20,6 +20,7 @@ import torch
 from pipeline.schema import CAMERA_RINGS, decode_sample
 from pipeline.train.config import load_config, to_yaml
 from pipeline.writer import iter_shard_samples
+from shared_data import require
 
 REPO = Path(__file__).resolve().parents[1]
 DDAD_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "ddad_dgp"
@@ -69,6 +70,7 @@ def _threads():
 def ddad_shards(tmp_path_factory):
     """scene_02 of the real DDAD sample at 192x352 (a small multiple of 32, to keep the CPU forward short)
     with self-occlusion masks (the bottom rows are vehicle body)."""
+    require(DDAD_ROOT)
     root = tmp_path_factory.mktemp("ddad_infer")
     masks = root / "mask"
     for cam in CAMERA_RINGS["ddad"]:

@@ -27,11 +27,13 @@ from pyquaternion import Quaternion
 from pipeline.imageops import MissingInputError
 from pipeline.schema import CAMERA_RINGS, decode_sample, encode_sample
 from pipeline.sources.nuscenes import NuScenesFormatError, NuScenesSource, ego_motion_aggressiveness
+from shared_data import needs
 
 REPO = Path(__file__).resolve().parents[1]
 KF = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "nuscenes_kf"
 RING = CAMERA_RINGS["nuscenes"]
 VERSION = "v1.0-test"
+pytestmark = needs(KF)
 
 
 def make_fixture(dst: Path, sweep_shift: float | None = None, drop_channel: str | None = None,

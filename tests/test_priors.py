@@ -18,6 +18,7 @@ import torch
 
 from pipeline.priors import PriorCheckpointError, SourceWithPriors, WorldModelPriors
 from pipeline.schema import decode_sample, encode_sample
+from shared_data import needs, require
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
 DDAD_ROOT = REAL / "ddad_dgp"
@@ -79,6 +80,7 @@ def checkpoints(tmp_path_factory):
 @pytest.fixture(scope="module")
 def real_images():
     """Four real DDAD camera images [4,96,160,3] uint8 RGB."""
+    require(DDAD_ROOT)
     files = sorted((DDAD_ROOT / "scene_02" / "rgb").glob("CAMERA_0[1-6]/*.jpg"))[:4]
     imgs = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files]
     return np.stack([cv2.resize(im[:1084], (160, 96), interpolation=cv2.INTER_AREA) for im in imgs])
@@ -147,6 +149,7 @@ def test_bad_checkpoints_fail_before_any_work(tmp_path, checkpoints):
         WorldModelPriors(str(da), str(no_sky))
 
 
+@needs(DDAD_ROOT)
 def test_source_with_priors_round_trips_through_the_shard_contract(checkpoints):
     from pipeline.sources.ddad import DDADSource
 
@@ -171,6 +174,7 @@ def build_shards_main(argv: list[str]) -> int:
     return mod.main(argv)
 
 
+@needs(DDAD_ROOT)
 def test_command_line_with_priors_writes_shards_the_loader_reads(checkpoints, tmp_path):
     from pipeline.loader import LoaderConfig, build_loader
     from pipeline.writer import read_manifest, verify
@@ -188,6 +192,7 @@ def test_command_line_with_priors_writes_shards_the_loader_reads(checkpoints, tm
     assert float(prior.min(1).values.max()) < 1e-4 and float(prior.max(1).values.min()) > 1 - 1e-4
 
 
+@needs(DDAD_ROOT)
 def test_command_line_refuses_a_bad_checkpoint_before_any_work(checkpoints, tmp_path, capsys):
     da, _ = checkpoints
     out = tmp_path / "out"

@@ -141,7 +141,7 @@ def _real_image(H: int = 448, W: int = 800) -> torch.Tensor:
 
     paths = sorted((REAL / "scene_01" / "rgb" / "CAMERA_01").glob("*.jpg"))
     if not paths:
-        pytest.skip(f"no real DDAD image under {REAL}")
+        pytest.skip(f"needs a real DDAD image under {REAL} (the shared real-data samples beside the repository, ../shared; absent here)")
     rgb = cv2.cvtColor(cv2.imread(str(paths[0])), cv2.COLOR_BGR2RGB)
     return torch.from_numpy(cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA)).permute(2, 0, 1)[None].float() / 255
 

@@ -53,7 +53,7 @@ class DataConfig:
     shards: str = "shards/nuscenes"
     train_split: str = "train"
     val_split: str = "val"
-    batch_size: int = 1  # samples (frame pairs, 12 images) per GPU; the paper states none (README: decisions)
+    batch_size: int = 1  # samples (frame pairs, 12 images) per GPU; the paper states none (docs/decisions.md)
     val_batch_size: int = 1
     num_workers: int = 4
     val_num_workers: int = 2
