@@ -9,7 +9,9 @@ Writes to --out (a new or empty folder, or with --overwrite an earlier report): 
 printed), table1.csv ... table5.csv, the curves as PNG (fig7_*.png: validation AbsRel and δ<1.25
 against step and epoch; loss_*.png: the loss terms) with their data in curves.csv, and report.json;
 then logs the folder to MLflow as the artifacts of a comparison run (tag semismd.kind=comparison)
-in the same experiment.  The MLflow store: --tracking-uri, else MLFLOW_TRACKING_URI.
+in the same experiment.  The MLflow store: --tracking-uri, else MLFLOW_TRACKING_URI, else the store the
+training jobs use by default, runs/<job>/mlflow.db (the job: the experiment's name without semismd-,
+e.g. runs/synthetic/mlflow.db for semismd-synthetic; --runs-dir to change runs/).
 Rows of the paper (pipeline/paper_results.yaml) are labelled paper-reported.
 Unknown experiment or run, a bad filter or benchmark file: an error naming it, exit 2, nothing written.
 """
@@ -42,13 +44,25 @@ def parse_args(argv):
     p.add_argument("--benchmark", default=None, help="jobs/benchmark_model.py --json output for Table V")
     p.add_argument("--out", required=True, help="report folder")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier report in --out")
-    p.add_argument("--tracking-uri", default=None, help="MLflow store (default MLFLOW_TRACKING_URI)")
+    p.add_argument("--tracking-uri", default=None, help="MLflow store (default MLFLOW_TRACKING_URI, else "
+                   "sqlite:///<runs-dir>/<job>/mlflow.db as training: <job> is the experiment without semismd-)")
+    p.add_argument("--runs-dir", default="runs", help="the training runs' folder for the default store "
+                   "(training's runs_dir; default runs)")
     p.add_argument("--no-mlflow-log", action="store_true", help="do not log the report as a comparison run")
     return p.parse_args(argv)
 
 
 class UsageError(ValueError):
     pass
+
+
+def default_store(experiment: str, runs_dir: str) -> str:
+    """The store training logs to by default (pipeline.train.tracking.default_tracking_uri of
+    ``<runs_dir>/<job>``), the job read off the experiment's name: ``semismd-<job>``."""
+    from pipeline.train.tracking import default_tracking_uri
+
+    job = experiment[len("semismd-"):] if experiment.startswith("semismd-") else experiment
+    return default_tracking_uri(Path(runs_dir) / job)
 
 
 def _check_out(out: Path, overwrite: bool) -> None:
@@ -126,14 +140,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from pipeline.compare import CompareError
 
-    uri = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI")
+    uri = args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or default_store(args.experiment, args.runs_dir)
     out = Path(args.out)
     try:
-        if not uri:
-            raise UsageError("no MLflow store: pass --tracking-uri URI (e.g. sqlite:///runs/ddad/mlflow.db) or set "
-                             "MLFLOW_TRACKING_URI")
         if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():
-            raise UsageError(f"MLflow store {uri!r} does not exist")  # MlflowClient would create an empty one
+            how = ("" if args.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") else
+                   f" (the default for experiment {args.experiment!r}: pass --tracking-uri, set MLFLOW_TRACKING_URI "
+                   f"or --runs-dir)")
+            raise UsageError(f"MLflow store {uri!r} does not exist{how}")  # MlflowClient would create an empty one
         _check_out(out, args.overwrite)
         client = MlflowClient(tracking_uri=uri)
         report = build_report(client, args)

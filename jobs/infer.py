@@ -1,5 +1,6 @@
 """Run a trained network: colourised depth, 16-bit metric depth and a fused point cloud per frame.
 
+    python jobs/infer.py --run runs/ddad/NAME --shards shards/ddad --split val [--limit 20] --out out/
     python jobs/infer.py --run runs/ddad/NAME --shards shards/ddad/val [--limit 20] --out out/
     python jobs/infer.py --checkpoint exports/ddad-best --images my_frame/ [--size 448x800] --out out/
 
@@ -52,7 +53,10 @@ def parse_args(argv):
     p.add_argument("--run", help="run folder runs/<job>/<name> (its newest complete checkpoint)")
     p.add_argument("--checkpoint", help="a checkpoint folder or a model export")
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--shards", help="a shard set (a folder with manifest.json)")
+    src.add_argument("--shards", help="a shard set (a folder with manifest.json), or a root holding <split>/ "
+                                      "(as jobs/evaluate.py)")
+    p.add_argument("--split", default=None, help="--shards ROOT: the split to read (default: the run's "
+                                                 "data.val_split)")
     src.add_argument("--images", help="a folder with six camera images and calibration.json")
     p.add_argument("--limit", type=int, default=0, help="at most N frames from the shards (0 = all)")
     p.add_argument("--size", type=parse_size, default=None, help="--images: network input HxW (multiples of 32)")
@@ -107,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.export import ModelSourceError, load_model
     from pipeline.infer import InferInputError, read_image_folder
     from pipeline.schema import CAMERA_RINGS
-    from pipeline.train.evaluate import ShardMismatchError, check_shards
+    from pipeline.train.evaluate import ShardMismatchError, check_shards, split_dir
 
     try:
         if args.run is None and args.checkpoint is None:
@@ -120,9 +124,11 @@ def main(argv: list[str] | None = None) -> int:
         loaded = load_model(args.run, args.checkpoint)
         cfg = loaded.cfg
         cameras = list(CAMERA_RINGS[cfg.data.dataset])
+        if args.split is not None and not args.shards:
+            raise UsageError("--split goes with --shards ROOT")
         if args.shards:
-            shard_dir = Path(args.shards)
-            check_shards(cfg, shard_dir, None)
+            shard_dir = split_dir(args.shards, args.split or cfg.data.val_split)
+            check_shards(cfg, shard_dir, args.split)
             total = count_frames(shard_dir, args.limit)
             frames = frames_from_shards(shard_dir, cfg, args.limit, args.num_workers)
         else:

@@ -248,3 +248,29 @@ def test_paper_numbers_file_matches_the_latex_tables():
     r5 = paper["table4"]["rows"][0]
     assert nums(row) == [r5[k] for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a3")]
     assert math.isclose(sum(ours[c] for c in ("CAM-01", "CAM-05", "CAM-06", "CAM-07", "CAM-08", "CAM-09")) / 6, 0.168)
+
+
+def test_compare_runs_finds_the_store_training_logs_to_by_default(store, tmp_path, monkeypatch, capsys):
+    """Without --tracking-uri or MLFLOW_TRACKING_URI, compare_runs reads the store a training run of
+    the experiment's job logs to by default (training's own resolver, run from the same folder)."""
+    import shutil
+
+    from pipeline.train.tracking import resolve_tracking_uri
+
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(REPO / "jobs/configs/synthetic.yaml", {"tracking": {"experiment": EXP}, "job": EXP})
+    uri, is_default = resolve_tracking_uri(cfg.tracking.tracking_uri, Path(cfg.runs_dir) / cfg.job)
+    assert is_default and uri.startswith("sqlite:///")
+    db = Path(uri[len("sqlite:///"):])
+    db.parent.mkdir(parents=True)
+    shutil.copy(store["uri"][len("sqlite:///"):], db)  # the fixture's runs, where training would have put them
+    out = tmp_path / "report"
+    assert _job("compare_runs").main(["--experiment", EXP, "--out", str(out), "--no-mlflow-log"]) == 0
+    names = {r["name"] for r in json.loads((out / "report.json").read_text())["runs"]}
+    assert names == {"A", "B"}
+    # elsewhere the default store does not exist: refused by name, not created empty
+    monkeypatch.chdir(tmp_path / "report")
+    assert _job("compare_runs").main(["--experiment", EXP, "--out", str(tmp_path / "r2"), "--no-mlflow-log"]) == 2
+    err = capsys.readouterr().err
+    assert "does not exist (the default for experiment 'cmp'" in err and not (tmp_path / "report" / "runs").exists()

@@ -259,3 +259,31 @@ def test_infer_on_an_image_folder_and_its_bad_input(tmp_path):
     assert infer.main(["--run", str(tmp_path / "runs" / "synthetic" / "nope"), "--images", str(folder),
                        "--size", "64x96", "--out", str(bad_out)]) == 2
     assert not bad_out.exists()
+
+
+def test_shards_root_with_split_reads_the_same_frames_as_the_split_folder(tmp_path, capsys):
+    """``--shards ROOT --split val`` (jobs/evaluate.py's form) and ``--shards ROOT/val`` read the same
+    frames; a split the root lacks, or --split without --shards, is refused (exit 2, nothing written)."""
+    from pipeline.sources.synthetic import SyntheticWorld
+    from pipeline.writer import write_shards
+
+    world = SyntheticWorld(scenes=1, frames_per_scene=2, height=64, width=96, seed=3, split="val")
+    write_shards(world, tmp_path / "s" / "val", samples_per_shard=1, progress=False)
+    keys = sorted(world.render(s).pair.key for s in world.specs())  # the world's own keys
+    run = tmp_path / "runs" / "synthetic" / "r"
+    write_checkpoint(run, "synthetic.yaml", {})
+    common = ["--run", str(run), "--no-cloud", "--num-workers", "0", "--no-progress"]
+    for name, shards in (("folder", ["--shards", str(tmp_path / "s" / "val")]),
+                         ("root", ["--shards", str(tmp_path / "s"), "--split", "val"]),
+                         ("root-default", ["--shards", str(tmp_path / "s")])):  # the run's data.val_split
+        out = tmp_path / name
+        assert _job("infer").main([*common, *shards, "--out", str(out)]) == 0, name
+        assert sorted(p.name for p in out.iterdir() if p.is_dir()) == keys, name
+    capsys.readouterr()
+    for bad, message in ((["--shards", str(tmp_path / "s"), "--split", "train"], "no shard set"),
+                         (["--images", str(tmp_path / "s"), "--split", "val"], "--split goes with --shards")):
+        out = tmp_path / "bad"
+        assert _job("infer").main([*common, *bad, "--out", str(out)]) == 2, bad
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
+        assert not out.exists()
