@@ -87,3 +87,46 @@ def test_bad_arguments_and_a_failing_measurement(tmp_path):
     assert r.returncode == 2 and "multiples of 32" in r.stderr
     r = _run("--quick", "--parts", "infer", "--set", "model.no_such_field=1")
     assert r.returncode == 1 and "no ModelConfig field 'no_such_field'" in r.stderr
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_a_measuring_child_ends_with_the_benchmark(sig):
+    """The benchmark stopped while a measurement runs (SIGTERM as a scheduler sends it, or kill -9)
+    leaves no measuring process behind: with SIGTERM the benchmark kills it and exits 143; with
+    kill -9 the kernel kills it (PR_SET_PDEATHSIG).  The processes are the real ones, found by psutil."""
+    import signal
+    import time
+
+    import psutil
+
+    proc = subprocess.Popen([sys.executable, str(JOB), "--sizes", "64x96", "--sam", "tiny", "--parts", "train",
+                             "--devices", "cpu", "--threads", "1", "--warmup", "0", "--repeats", "100000"],
+                            cwd=REPO, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        parent = psutil.Process(proc.pid)
+        deadline = time.monotonic() + 240
+        workers = []
+        while not workers:
+            assert proc.poll() is None and time.monotonic() < deadline, "no measuring child appeared"
+            workers = [c for c in parent.children(recursive=True) if "--worker" in c.cmdline()]
+            time.sleep(0.2)
+        time.sleep(2)  # the child is past its start-up, measuring
+        assert all(w.is_running() for w in workers)
+        os.kill(proc.pid, getattr(signal, sig))
+        rc = proc.wait(timeout=60)
+        assert rc == (143 if sig == "SIGTERM" else -signal.SIGKILL), (rc, proc.stderr.read()[-2000:])
+
+        def gone(p):
+            try:
+                return p.status() == psutil.STATUS_ZOMBIE
+            except psutil.NoSuchProcess:
+                return True
+
+        deadline = time.monotonic() + 30
+        while not all(gone(w) for w in workers):
+            assert time.monotonic() < deadline, f"measuring processes left after {sig}: {[w.pid for w in workers]}"
+            time.sleep(0.2)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()

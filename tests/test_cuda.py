@@ -107,8 +107,7 @@ def test_bf16_channels_last_training_step_and_inference_match_fp32():
     """One training step of the paper's loss under bf16 autocast with channels-last convolutions
     is finite, its depth within bf16's precision of fp32's; inference (inference_mode, no pose)
     gives the same depth as the training forward."""
-    sys.path.insert(0, str(REPO / "jobs"))
-    from benchmark_model import _to_channels_last, make_batch
+    from pipeline.bench.model import _to_channels_last, make_batch
 
     from pipeline.infer import predict_depth
     from semismd.losses import SemiSMDLoss

@@ -1,0 +1,66 @@
+"""The benchmarks' logic (the jobs in ``jobs/benchmark_*.py`` parse arguments and call it).
+
+* ``pipeline.bench.model``: time and peak memory of the network's training step and inference,
+  each measurement in its own process (``jobs/benchmark_model.py``);
+* ``pipeline.bench.data``: member decode costs, the loader against its limits, the shard builder
+  (``jobs/benchmark_data.py``).
+
+Child processes end with their parent, however it ends: each child asks the kernel for SIGKILL when
+its parent dies (``die_with_parent``: Linux ``PR_SET_PDEATHSIG``, then a check that the parent did
+not die first), which covers kill -9 of the parent; and the parent turns SIGTERM and SIGINT into a
+clean exit that kills its children first (``end_children_on_signal``).
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+
+#: process groups (one per measuring child, started with start_new_session=True) to kill on exit
+LIVE_GROUPS: set[int] = set()
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Make the calling (child) process end when ``parent_pid`` does, kill -9 of the parent included.
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, then exit at once if the parent died before that took
+    effect (the child was re-parented).  Elsewhere: a watchdog thread polling the parent PID."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        if os.getppid() != parent_pid:
+            os._exit(1)
+        return
+
+    def watch():  # pragma: no cover - not Linux
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="die-with-parent").start()
+
+
+def kill_live_groups() -> None:
+    for pgid in list(LIVE_GROUPS):
+        try:
+            os.killpg(pgid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        LIVE_GROUPS.discard(pgid)
+
+
+def end_children_on_signal() -> None:
+    """In the parent (main thread): SIGTERM and SIGINT kill the children's process groups in
+    ``LIVE_GROUPS`` and exit with 128 + the signal (SystemExit, so ``finally`` blocks and
+    multiprocessing's exit handler, which terminates daemonic children, still run)."""
+
+    def handler(signum, frame):
+        kill_live_groups()
+        raise SystemExit(128 + signum)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, handler)
