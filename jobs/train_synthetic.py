@@ -4,8 +4,9 @@
         The README's main command: builds small synthetic train/val shards under
         shards/synthetic/ if they are missing, trains a few minutes on the CPU
         (96 steps at 64x96, lr 5e-4), evaluates before the first step, half-way and at
-        the end, logs everything to MLflow (sqlite in runs/synthetic/) and prints the
-        commands that open the MLflow UI and that compare the runs.
+        the end, logs everything to MLflow (sqlite in runs/synthetic/) and prints, ready to paste
+        without an active venv (.venv/bin/...), the commands that open the MLflow UI, the URL of
+        the run's page there, and the command that compares the runs.
         Overrides still apply: --demo --train.epochs 1
 
     python jobs/train_synthetic.py --shards shards/synthetic --run NAME [--resume auto] [--set k=v ...]
@@ -30,10 +31,34 @@ DEMO_TRAIN = ["--train.epochs", "3", "--train.log_every", "8", "--eval.at_start"
 
 
 def shard_command(split: str, path: Path) -> str:
+    from pipeline.train.commands import python_command, shell_path
+
+    py = python_command()
     scenes, frames = DEMO_WORLD.get(split, DEMO_WORLD["val"])
-    return (f"python jobs/build_shards.py synthetic --split {split} --out {path} --scenes {scenes} "
-            f"--frames-per-scene {frames} --height {DEMO_SIZE[0]} --width {DEMO_SIZE[1]} --samples-per-shard 4"
-            f"   (or: python jobs/train_synthetic.py --demo)")
+    return (f"{py} {shell_path(REPO_ROOT / 'jobs' / 'build_shards.py')} synthetic --split {split} --out {path} "
+            f"--scenes {scenes} --frames-per-scene {frames} --height {DEMO_SIZE[0]} --width {DEMO_SIZE[1]} "
+            f"--samples-per-shard 4   (or: {py} {shell_path(REPO_ROOT / 'jobs' / 'train_synthetic.py')} --demo)")
+
+
+def print_next_steps(cfg) -> None:
+    """The commands to look at the finished demo run, as paths that run without an active venv, and
+    the run's page in the MLflow UI; tags the experiment as model training for the UI."""
+    from mlflow import MlflowClient
+
+    from pipeline.train.commands import finish_commands, mark_training_experiment
+    from pipeline.train.run_folder import read_record
+
+    record = read_record(Path(cfg.runs_dir) / cfg.job / cfg.run) or {}
+    uri, run_id = record.get("tracking_uri"), record.get("mlflow_run_id")
+    if not (uri and run_id):
+        return
+    client = MlflowClient(tracking_uri=uri)
+    experiment_id = client.get_run(run_id).info.experiment_id
+    mark_training_experiment(client, experiment_id)
+    print("\nthe demo's run, with commands that run as printed (no need to activate the venv):")
+    for what, command in finish_commands(tracking_uri=uri, experiment=cfg.experiment, experiment_id=experiment_id,
+                                         run_id=run_id, job=cfg.job, repo_root=REPO_ROOT):
+        print(f"{what}:\n  {command}")
 
 
 def demo(recipe: str, overrides: list[str]) -> int:
@@ -66,7 +91,10 @@ def demo(recipe: str, overrides: list[str]) -> int:
                                 "--width", str(DEMO_SIZE[1]), "--samples-per-shard", "4", "--no-progress"])
         if rc != 0:
             return rc
-    return job_main(["--config", recipe, *over], recipe=Path(recipe), shard_command=shard_command)
+    rc = job_main(["--config", recipe, *over], recipe=Path(recipe), shard_command=shard_command)
+    if rc == 0:
+        print_next_steps(cfg)
+    return rc
 
 
 if __name__ == "__main__":

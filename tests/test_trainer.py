@@ -313,32 +313,78 @@ def test_job_cli_print_config_and_bad_key(tmp_path, capsys):
 @pytest.mark.slow
 def test_demo_command_end_to_end(tmp_path):
     """The README's main command (shortened to one epoch), into a temporary folder: builds the
-    shards, trains, evaluates, logs to MLflow and prints how to open the UI."""
+    shards, trains, evaluates, logs to MLflow and prints how to look at the run.  The interpreter is
+    the venv's, reached as ``.venv/bin/python`` below the working folder, as from a fresh clone;
+    the commands it prints are then run as printed by a shell whose PATH lacks the venv: the MLflow
+    UI serves the run named by the printed page URL, and the comparison (no --tracking-uri: the
+    default store) holds the demo's final AbsRel."""
+    import signal
+    import socket
     import subprocess
     import sys
+    import time
+    import urllib.request
 
-    env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true")
+    venv = Path(sys.prefix)
+    assert (venv / "pyvenv.cfg").is_file(), "the tests run in the project's venv"
+    (tmp_path / ".venv").symlink_to(venv)  # a clone's .venv/, seen from its root
+    bare_path = "/usr/local/bin:/usr/bin:/bin"  # no venv on it
+    env = dict(os.environ, MLFLOW_DISABLE_TELEMETRY="true", PATH=bare_path)
     env.pop("MLFLOW_TRACKING_URI", None)
-    proc = subprocess.run([sys.executable, str(REPO / "jobs" / "train_synthetic.py"), "--demo",
+    env.pop("VIRTUAL_ENV", None)
+    proc = subprocess.run([".venv/bin/python", str(REPO / "jobs" / "train_synthetic.py"), "--demo",
                            "--shards", str(tmp_path / "shards"), "--runs_dir", str(tmp_path / "runs"),
                            "--train.epochs", "1", "--eval.every_steps", "0"],
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     db = (tmp_path / "runs" / "synthetic" / "mlflow.db").resolve()
-    assert f"mlflow ui --backend-store-uri sqlite:///{db}" in proc.stdout
     assert "evaluation at step 0" in proc.stdout and "evaluation at step 32" in proc.stdout
     for split in ("train", "val"):
         assert (tmp_path / "shards" / split / "manifest.json").is_file()
-    # the comparison command it prints works as printed, and its table holds the demo's final AbsRel
-    line = next(l for l in proc.stdout.splitlines() if "jobs/compare_runs.py" in l).strip()
-    assert line.startswith("python jobs/compare_runs.py --experiment semismd-synthetic")
-    argv = line.split()[2:]
-    cmp_ = subprocess.run([sys.executable, str(REPO / "jobs" / "compare_runs.py"), *argv], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=600)
-    assert cmp_.returncode == 0, cmp_.stdout[-3000:] + cmp_.stderr[-3000:]
+    lines = proc.stdout.split("(no need to activate the venv):\n", 1)[1].splitlines()
+    printed = {lines[i].rstrip(":"): lines[i + 1].strip() for i in range(0, len(lines) - 1, 2)}
+    ui, url, compare = (next(v for k, v in printed.items() if k.startswith(w)) for w in ("open the MLflow UI",
+                                                                                         "then this run", "compare"))
+    assert ui == f".venv/bin/mlflow ui --backend-store-uri sqlite:///{db} --port 5000", ui
+    assert compare.startswith(".venv/bin/python ") and "--tracking-uri" not in compare, compare
+
+    def shell(line, **kw):
+        return subprocess.Popen(["/bin/bash", "-c", line], cwd=tmp_path, env=env, **kw)
+
+    # the comparison, as printed: its table holds the demo's final AbsRel
+    cmp_ = shell(compare, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out, err = cmp_.communicate(timeout=600)
+    assert cmp_.returncode == 0, out[-3000:] + err[-3000:]
     final = json.loads(sorted((tmp_path / "runs" / "synthetic").glob("demo-*/eval/step-*.json"))[-1].read_text())
     report = "\n".join(p.read_text() for p in (tmp_path / "reports" / "synthetic").glob("*.md"))
     assert f"{final['metrics']['val/all/abs_rel']:.3f}" in report, report[:2000]
+
+    # the MLflow UI, as printed (on a free port instead of 5000: the last --port wins), serves the run of the URL
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = shell(f"{ui} --port {port}", stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                   start_new_session=True)
+    try:
+        experiment_id, run_id = url.split("#/experiments/", 1)[1].split("?")[0].split("/runs/")
+        assert url.startswith("http://127.0.0.1:5000/#/experiments/") and "workflowType=machine_learning" in url
+        api = f"http://127.0.0.1:{port}/api/2.0/mlflow"
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                with urllib.request.urlopen(f"{api}/runs/get?run_id={run_id}", timeout=5) as r:
+                    run = json.loads(r.read())["run"]
+                break
+            except OSError:
+                assert server.poll() is None and time.monotonic() < deadline, "the printed mlflow ui did not serve"
+                time.sleep(1)
+        assert run["info"]["experiment_id"] == experiment_id and run["info"]["status"] == "FINISHED"
+        with urllib.request.urlopen(f"{api}/experiments/get?experiment_id={experiment_id}", timeout=5) as r:
+            tags = {t["key"]: t["value"] for t in json.loads(r.read())["experiment"].get("tags", [])}
+        assert tags.get("mlflow.experimentKind") == "custom_model_development"  # opens as training, not GenAI
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(timeout=60)
 
 
 def test_a_damaged_checkpoint_falls_back_to_the_previous_one_with_a_warning(tmp_path, shards, capsys):
