@@ -102,6 +102,7 @@ def build_report(client, args) -> dict:
 
 
 def write_report(report: dict, folder: Path) -> dict:
+    from pipeline import compare as cmp
     from pipeline.fileio import write_atomic
     from pipeline.vis import plot_curves
 
@@ -118,7 +119,7 @@ def write_report(report: dict, folder: Path) -> dict:
     rows.writerow(["run", "run_id", "metric", "x_axis", "x", "value"])
     ids = {r.label: r.run_id for r in runs}
     for name, (key, by, series) in report["curves"].items():
-        figures[name] = plot_curves(series, folder / name, title=f"{key} against {by}", xlabel=by, ylabel=key)
+        figures[name] = plot_curves(series, folder / name, **cmp.curve_labels(key, by, runs))
         for label, pts in series.items():
             rows.writerows([label, ids[label], key, by, repr(x), repr(y)] for x, y in pts)
     write_atomic(folder / "curves.csv", buf.getvalue())

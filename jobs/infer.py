@@ -213,7 +213,7 @@ def _write_frame(folder: Path, cameras, images, depth, K, E, excl, lidar, d_min,
         write_depth_png16(folder / f"{name}_depth16.png", shown_depth[c])
         files += [f"{name}_depth.png", f"{name}_depth16.png"]
     mosaic = depth_mosaic(shown_imgs.transpose(0, 3, 1, 2).astype(np.float32) / 255.0, shown_depth,
-                          lidar if input_size is None else None, d_min, d_max)
+                          lidar if input_size is None else None, d_min, d_max, cameras=cameras)
     write_png(folder / "mosaic.png", mosaic)
     files.append("mosaic.png")
     if not args.no_cloud:

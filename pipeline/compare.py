@@ -42,6 +42,35 @@ METRIC_TITLES = {"abs_rel": "Abs.Rel.", "sq_rel": "Sq.Rel.", "rmse": "RMSE", "rm
                  "a1": "δ<1.25", "a2": "δ<1.25²", "a3": "δ<1.25³"}
 CURVE_METRICS = ("val/all/abs_rel", "val/all/a1")
 LOSS_TERMS = ("train/loss", "train/depth", "train/curvature", "train/reprojection", "train/semantic")
+#: what a curve's y axis shows, in words (METRIC_TITLES' names, as the paper writes them, for the depth errors)
+CURVE_NAMES = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE (m)", "rmse_log": "RMSE log",
+               "a1": "δ<1.25", "a2": "δ<1.25²", "a3": "δ<1.25³", "train/loss": "training loss (total, balanced)",
+               "train/depth": "sparse depth loss L_d", "train/curvature": "curvature loss L_∇",
+               "train/reprojection": "reprojection loss L_rep", "train/semantic": "semantic loss L_seg"}
+AXIS_NAMES = {"step": "training step", "epoch": "epoch"}
+
+
+def curve_labels(key: str, by: str, runs: list["RunNumbers"]) -> dict[str, str]:
+    """Readable title and axis names of the curve of metric ``key`` against ``by`` (step or epoch):
+    ``{"title", "xlabel", "ylabel"}``.  A validation metric (``val/all/a1``, ``val_80m/all/abs_rel``)
+    is named as the paper does (δ<1.25, AbsRel), with the dataset(s) of the runs and the depth cap
+    D_max it was evaluated at (the run's ``val/max_depth_m``, or the ``val_<cap>m`` prefix)."""
+    parts = key.split("/")
+    datasets = ", ".join(sorted({r.dataset for r in runs})) or "no runs"
+    if parts[0].startswith("val") and len(parts) == 3:
+        prefix, where, name = parts
+        if prefix.startswith("val_") and prefix.endswith("m"):
+            caps = {float(prefix[4:-1])}
+        else:
+            caps = {r.metrics.get("val/max_depth_m") for r in runs} - {None}
+        cap = (" " + " / ".join(f"{c:g}" for c in sorted(caps)) + " m") if caps else " of the dataset"
+        cams = "all cameras" if where == "all" else where
+        ylabel = CURVE_NAMES.get(name, name)
+        title = f"Validation {ylabel}, {cams}, {datasets}, D_max{cap}"
+    else:
+        ylabel = CURVE_NAMES.get(key, key)
+        title = f"{ylabel[0].upper()}{ylabel[1:]}, {datasets}"
+    return {"title": title, "xlabel": AXIS_NAMES.get(by, by), "ylabel": ylabel}
 
 
 class CompareError(ValueError):

@@ -6,9 +6,11 @@ error on a fixed linear scale ``[0, err_max]`` (JET on black).  Fixed ranges mak
 mean the same metres in every image, camera and evaluation.
 
 * ``colorize_depth`` / ``colorize_error``: the colour maps alone (uint8 RGB, the input's size);
-* ``depth_colorbar`` / ``error_colorbar``: a horizontal strip with ticks and a label in metres;
+* ``depth_colorbar`` / ``error_colorbar``: a horizontal strip with ticks in metres, its top value
+  written at its right end with the unit (``80 m``);
 * ``depth_image``: a depth map with its bar underneath; ``depth_mosaic``: the six-camera picture
-  of one sample (images, depth + bar, error + bar);
+  of one sample (images, depth + bar, error + bar), with ``cameras``: the camera names above the
+  columns and the rows named on the left;
 * ``write_png`` (RGB) and ``write_depth_png16`` (metric depth, uint16 = metres x 256), atomically;
 * ``plot_curves``: metric-against-step line plots (matplotlib, headless).
 """
@@ -91,7 +93,8 @@ def _fmt_m(v: float) -> str:
 
 def _strip(width: int, colours: np.ndarray, ticks: list[tuple[float, str]], label: str) -> np.ndarray:
     """A white strip ``width`` wide: the colour ramp ``colours`` [width,3] as a band, tick marks at
-    positions t in [0, 1] with their text, and ``label`` at the right end."""
+    positions t in [0, 1] with their text, and ``label`` (the top value and its unit) right-aligned
+    under the right end, where the ramp's top is; a tick mark is drawn there too."""
     s = _bar_scale(width)
     band_h, text_h = max(4, round(8 * s)), max(9, round(14 * s))
     h = band_h + text_h + max(2, round(4 * s))
@@ -122,8 +125,8 @@ def depth_colorbar(width: int, d_min: float, d_max: float) -> np.ndarray:
     _check_range(d_min, d_max)
     t = np.linspace(0.0, 1.0, width)
     ramp = colorize_depth(d_min * (d_max / d_min) ** t[None, :], d_min, d_max)[0]
-    ticks = [(float(_depth_t(v, d_min, d_max)), _fmt_m(v)) for v in depth_ticks(d_min, d_max)]
-    return _strip(width, ramp, ticks, "depth m (log)")
+    ticks = [(float(_depth_t(v, d_min, d_max)), _fmt_m(v)) for v in depth_ticks(d_min, d_max) if v < d_max]
+    return _strip(width, ramp, ticks + [(1.0, "")], f"{_fmt_m(d_max)} m")
 
 
 def error_colorbar(width: int, err_max: float) -> np.ndarray:
@@ -133,10 +136,8 @@ def error_colorbar(width: int, err_max: float) -> np.ndarray:
     u8 = np.round(np.linspace(0, 255, width)).astype(np.uint8)[None, :]
     ramp = cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_JET), cv2.COLOR_BGR2RGB)[0]
     step = _nice_step(err_max / 5)
-    ticks = [(v / err_max, _fmt_m(v)) for v in np.arange(0.0, err_max + 1e-9, step)]
-    if ticks[-1][0] < 0.999:
-        ticks.append((1.0, _fmt_m(err_max)))
-    return _strip(width, ramp, ticks, "|error| m")
+    ticks = [(v / err_max, _fmt_m(v)) for v in np.arange(0.0, err_max + 1e-9, step) if v / err_max < 0.999]
+    return _strip(width, ramp, ticks + [(1.0, "")], f"{_fmt_m(err_max)} m")
 
 
 def _nice_step(x: float) -> float:
@@ -153,13 +154,15 @@ def depth_image(depth: np.ndarray, d_min: float, d_max: float) -> np.ndarray:
 
 
 def depth_mosaic(images: np.ndarray, pred: np.ndarray, gt: np.ndarray | None, d_min: float, d_max: float,
-                 err_max: float = 5.0) -> np.ndarray:
+                 err_max: float = 5.0, cameras: list[str] | None = None) -> np.ndarray:
     """The six-camera picture of one sample.
 
     images [N,3,H,W] float RGB in [0,1]; pred [N,H,W] metres; gt [N,H,W] metres (0 = no LiDAR)
     or None (no LiDAR: no error row).  Returns uint8 RGB, columns = cameras in ring order:
     row 0 the images (H), row 1 predicted depth (``colorize_depth``, H) and its colour bar,
-    row 2 the LiDAR error (``colorize_error``, H) and its colour bar.
+    row 2 the LiDAR error (``colorize_error``, H) and its colour bar.  With ``cameras`` (N names)
+    a header strip names each column and a left margin names each row ("image", "depth, log",
+    "|pred - LiDAR|"), so the picture is [hdr + rows, margin + N*W, 3]; without, [rows, N*W, 3].
     """
     if images.ndim != 4 or images.shape[1] != 3:
         raise ValueError(f"depth_mosaic: images must be [N,3,H,W], got {images.shape}")
@@ -171,10 +174,43 @@ def depth_mosaic(images: np.ndarray, pred: np.ndarray, gt: np.ndarray | None, d_
     rows = [np.concatenate(list(rgb), axis=1),
             np.concatenate([colorize_depth(pred[i], d_min, d_max) for i in range(n)], axis=1),
             depth_colorbar(n * w, d_min, d_max)]
+    names = ["image", "depth, log", None]
     if gt is not None:
         rows += [np.concatenate([colorize_error(pred[i], gt[i], err_max) for i in range(n)], axis=1),
                  error_colorbar(n * w, err_max)]
-    return np.concatenate(rows, axis=0)
+        names += ["|pred - LiDAR|", None]
+    if cameras is None:
+        return np.concatenate(rows, axis=0)
+    if len(cameras) != n:
+        raise ValueError(f"depth_mosaic: {len(cameras)} camera names for {n} cameras")
+    return _labelled(rows, names, list(cameras), w)
+
+
+def _text_block(height: int, width: int, text: str, scale: float, centre: bool) -> np.ndarray:
+    """A white [height, width, 3] block with ``text`` in black, centred (or left-aligned), vertically centred;
+    the font is shrunk to fit the width."""
+    out = np.full((height, width, 3), 255, np.uint8)
+    thick = max(1, round(scale * 1.5))
+    (tw, th), _ = cv2.getTextSize(text, _FONT, scale, thick)
+    while tw > width - 4 and scale > 0.25:
+        scale *= 0.9
+        (tw, th), _ = cv2.getTextSize(text, _FONT, scale, thick)
+    x = max(2, (width - tw) // 2) if centre else 4
+    cv2.putText(out, text, (x, (height + th) // 2), _FONT, scale, (0, 0, 0), thick, cv2.LINE_AA)
+    return out
+
+
+def _labelled(rows: list[np.ndarray], names: list[str | None], cameras: list[str], w: int) -> np.ndarray:
+    scale = float(np.clip(w / 260.0, 0.35, 1.6))
+    (lw, lh), _ = cv2.getTextSize("|pred - LiDAR|", _FONT, scale, max(1, round(scale * 1.5)))
+    margin = lw + 10
+    header = np.concatenate([_text_block(lh + 12, w, c, scale, True) for c in cameras], axis=1)
+    out = [np.concatenate([np.full((header.shape[0], margin, 3), 255, np.uint8), header], axis=1)]
+    for row, name in zip(rows, names):
+        label = (_text_block(row.shape[0], margin, name, scale, False) if name
+                 else np.full((row.shape[0], margin, 3), 255, np.uint8))
+        out.append(np.concatenate([label, row], axis=1))
+    return np.concatenate(out, axis=0)
 
 
 # ----------------------------------------------------------------------------- files
@@ -225,7 +261,7 @@ def plot_curves(series: dict[str, list[tuple[float, float]]], path: str | os.Pat
         xs, ys = zip(*pts)
         ax.plot(xs, ys, marker="o" if len(pts) < 30 else None, markersize=3, linewidth=1.4, label=label)
         drawn[label] = len(pts)
-    ax.set_title(title)
+    ax.set_title(title, fontsize=10)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.grid(True, alpha=0.3)

@@ -274,3 +274,20 @@ def test_compare_runs_finds_the_store_training_logs_to_by_default(store, tmp_pat
     assert _job("compare_runs").main(["--experiment", EXP, "--out", str(tmp_path / "r2"), "--no-mlflow-log"]) == 2
     err = capsys.readouterr().err
     assert "does not exist (the default for experiment 'cmp'" in err and not (tmp_path / "report" / "runs").exists()
+
+
+def test_curve_titles_and_axes_are_named_as_the_paper_names_them():
+    """Readable names instead of MLflow keys: the metric as the paper writes it, the dataset, D_max."""
+    from types import SimpleNamespace
+
+    from pipeline.compare import curve_labels
+
+    run = SimpleNamespace(dataset="ddad", metrics={"val/max_depth_m": 200.0})
+    a1 = curve_labels("val/all/a1", "step", [run])
+    assert a1 == {"title": "Validation δ<1.25, all cameras, ddad, D_max 200 m", "xlabel": "training step",
+                  "ylabel": "δ<1.25"}
+    at80 = curve_labels("val_80m/all/abs_rel", "epoch", [run])
+    assert at80["title"] == "Validation AbsRel, all cameras, ddad, D_max 80 m" and at80["xlabel"] == "epoch"
+    assert curve_labels("train/depth", "step", [run])["ylabel"] == "sparse depth loss L_d"
+    for key in ("val/all/abs_rel", "val/all/a1", "train/loss"):  # no raw key left in what is drawn
+        assert key not in " ".join(curve_labels(key, "step", [run]).values())

@@ -111,7 +111,8 @@ def test_infer_on_real_ddad_writes_input_size_pictures_and_a_cloud_on_valid_pixe
         assert col.shape[1] == W and col.shape[0] > H  # the input size, plus its colour bar underneath
         assert (depth16[cam] > 0).all()  # a prediction at every pixel, in [D_min, D_max]
     mosaic = cv2.imread(str(frame / "mosaic.png"))
-    assert mosaic.shape[1] == 6 * W and mosaic.shape[0] > 3 * H  # images, depth and LiDAR error rows + bars
+    # images, depth and LiDAR error rows + bars, camera names above and row names left of them
+    assert mosaic.shape[1] > 6 * W and mosaic.shape[0] > 3 * H
 
     cloud = read_ply(frame / "cloud.ply")
     pts = np.stack([cloud["x"], cloud["y"], cloud["z"]], 1).astype(np.float64)
@@ -287,3 +288,34 @@ def test_shards_root_with_split_reads_the_same_frames_as_the_split_folder(tmp_pa
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, err
         assert not out.exists()
+
+
+def test_a_labelled_mosaic_names_its_cameras_and_rows_and_keeps_the_pictures():
+    """With camera names the mosaic gains a header (one name per column) and a left margin (one name
+    per row) around exactly the unlabelled picture; each colour bar writes its top value and unit
+    under its right end."""
+    from pipeline.vis import depth_colorbar, depth_mosaic, error_colorbar
+
+    rng = np.random.default_rng(0)
+    n, h, w = 6, 64, 96
+    images = rng.random((n, 3, h, w)).astype(np.float32)
+    pred = rng.uniform(1.0, 80.0, (n, h, w)).astype(np.float32)
+    gt = np.where(rng.random((n, h, w)) < 0.1, pred + 1.0, 0.0).astype(np.float32)
+    plain = depth_mosaic(images, pred, gt, 0.1, 80.0)
+    names = list(CAMERA_RINGS["nuscenes"])
+    labelled = depth_mosaic(images, pred, gt, 0.1, 80.0, cameras=names)
+    top, left = labelled.shape[0] - plain.shape[0], labelled.shape[1] - plain.shape[1]
+    assert top > 8 and left > 20
+    assert np.array_equal(labelled[top:, left:], plain)  # the pictures themselves unchanged
+    header, margin = labelled[:top, left:], labelled[top:, :left]
+    for c in range(n):  # every column has its name written above it (dark text on white)
+        assert (header[:, c * w:(c + 1) * w] < 128).any(), names[c]
+    row_starts = [0, h, 2 * h + depth_colorbar(n * w, 0.1, 80.0).shape[0]]  # image, depth, error rows
+    for r0 in row_starts:
+        assert (margin[r0:r0 + h] < 128).any(), r0
+    with pytest.raises(ValueError, match="5 camera names for 6 cameras"):
+        depth_mosaic(images, pred, gt, 0.1, 80.0, cameras=names[:5])
+    # the bars' top value: text under the right end of the ramp, where the bar's top colour is
+    for bar in (depth_colorbar(600, 0.1, 80.0), error_colorbar(600, 5.0)):
+        band = int(np.argmax((bar == 255).all(axis=(1, 2))))  # first all-white row: below the colour band
+        assert (bar[band + 3:, -40:] < 100).any()
