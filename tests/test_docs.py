@@ -8,6 +8,7 @@ rule: lower case, punctuation and symbols dropped, each space a hyphen, a repeat
 """
 from __future__ import annotations
 
+import functools
 import json
 import re
 import subprocess
@@ -116,7 +117,7 @@ def test_the_readmes_first_two_commands_name_what_exists():
     spec = project["requires-python"]
     assert re.fullmatch(r">=\s*3\.(\d+).*", spec) and int(re.match(r">=\s*3\.(\d+)", spec).group(1)) <= 11, spec
     assert (REPO / "jobs" / "train_synthetic.py").is_file()
-    assert "--demo" in _helps(["train_synthetic"])["train_synthetic"][1]
+    assert "--demo" in _help_of_every_job()["train_synthetic"][1]
 
 
 _HELP_RUNNER = r"""
@@ -136,7 +137,10 @@ print(json.dumps(out))
 """
 
 
-def _helps(names: list[str]) -> dict[str, tuple[int, str]]:
+@functools.lru_cache(maxsize=None)
+def _help_of_every_job() -> dict[str, tuple[int, str]]:
+    """``jobs/<name>.py --help`` of every job script: (exit code, output), all in one process."""
+    names = sorted(p.stem for p in (REPO / "jobs").glob("*.py"))
     proc = subprocess.run([sys.executable, "-c", _HELP_RUNNER, *names], cwd=REPO, capture_output=True, text=True,
                           timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -175,7 +179,7 @@ def test_every_job_of_the_readme_table_starts_with_help_and_knows_the_flags_show
             jobs.setdefault(stem, set()).update(flags)
     assert {"build_shards", "train_synthetic", "train_nuscenes", "train_ddad", "evaluate", "compare_runs", "infer",
             "export_model", "benchmark_data", "benchmark_model"} <= set(jobs), sorted(jobs)
-    helps = _helps(sorted(jobs))
+    helps = _help_of_every_job()
     for stem, flags in jobs.items():
         code, text = helps[stem]
         assert code == 0, f"jobs/{stem}.py --help: exit {code}\n{text[-2000:]}"
