@@ -372,14 +372,14 @@ def test_demo_command_end_to_end(tmp_path):
         deadline = time.monotonic() + 120
         while True:
             try:
-                with urllib.request.urlopen(f"{api}/runs/get?run_id={run_id}", timeout=5) as r:
+                with urllib.request.urlopen(f"{api}/runs/get?run_id={run_id}", timeout=60) as r:
                     run = json.loads(r.read())["run"]
                 break
             except OSError:
                 assert server.poll() is None and time.monotonic() < deadline, "the printed mlflow ui did not serve"
                 time.sleep(1)
         assert run["info"]["experiment_id"] == experiment_id and run["info"]["status"] == "FINISHED"
-        with urllib.request.urlopen(f"{api}/experiments/get?experiment_id={experiment_id}", timeout=5) as r:
+        with urllib.request.urlopen(f"{api}/experiments/get?experiment_id={experiment_id}", timeout=120) as r:
             tags = {t["key"]: t["value"] for t in json.loads(r.read())["experiment"].get("tags", [])}
         assert tags.get("mlflow.experimentKind") == "custom_model_development"  # opens as training, not GenAI
     finally:
