@@ -31,13 +31,10 @@ DEMO_TRAIN = ["--train.epochs", "3", "--train.log_every", "8", "--eval.at_start"
 
 
 def shard_command(split: str, path: Path) -> str:
-    from pipeline.train.commands import python_command, shell_path
-
-    py = python_command()
     scenes, frames = DEMO_WORLD.get(split, DEMO_WORLD["val"])
-    return (f"{py} {shell_path(REPO_ROOT / 'jobs' / 'build_shards.py')} synthetic --split {split} --out {path} "
-            f"--scenes {scenes} --frames-per-scene {frames} --height {DEMO_SIZE[0]} --width {DEMO_SIZE[1]} "
-            f"--samples-per-shard 4   (or: {py} {shell_path(REPO_ROOT / 'jobs' / 'train_synthetic.py')} --demo)")
+    return (f"python jobs/build_shards.py synthetic --split {split} --out {path} --scenes {scenes} "
+            f"--frames-per-scene {frames} --height {DEMO_SIZE[0]} --width {DEMO_SIZE[1]} --samples-per-shard 4"
+            f"   (or: python jobs/train_synthetic.py --demo)")
 
 
 def print_next_steps(cfg) -> None:
