@@ -22,6 +22,7 @@ import torch
 import yaml
 
 from pipeline.train.config import load_config
+from shared_data import require
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_TEX = Path(__file__).resolve().parents[2] / "shared" / "docs" / "paper" / "semi-smd.tex"
@@ -225,6 +226,7 @@ def test_metric_history_keeps_one_value_per_step_the_latest(store):
 
 def test_paper_numbers_file_matches_the_latex_tables():
     """Spot checks of the transcription against ../shared/docs/paper/semi-smd.tex itself."""
+    require(PAPER_TEX)
     tex = PAPER_TEX.read_text()
     paper = yaml.safe_load((REPO / "pipeline" / "paper_results.yaml").read_text())["tables"]
     def nums(s: str) -> list[float]:
@@ -246,3 +248,46 @@ def test_paper_numbers_file_matches_the_latex_tables():
     r5 = paper["table4"]["rows"][0]
     assert nums(row) == [r5[k] for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a3")]
     assert math.isclose(sum(ours[c] for c in ("CAM-01", "CAM-05", "CAM-06", "CAM-07", "CAM-08", "CAM-09")) / 6, 0.168)
+
+
+def test_compare_runs_finds_the_store_training_logs_to_by_default(store, tmp_path, monkeypatch, capsys):
+    """Without --tracking-uri or MLFLOW_TRACKING_URI, compare_runs reads the store a training run of
+    the experiment's job logs to by default (training's own resolver, run from the same folder)."""
+    import shutil
+
+    from pipeline.train.tracking import resolve_tracking_uri
+
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(REPO / "jobs/configs/synthetic.yaml", {"tracking": {"experiment": EXP}, "job": EXP})
+    uri, is_default = resolve_tracking_uri(cfg.tracking.tracking_uri, Path(cfg.runs_dir) / cfg.job)
+    assert is_default and uri.startswith("sqlite:///")
+    db = Path(uri[len("sqlite:///"):])
+    db.parent.mkdir(parents=True)
+    shutil.copy(store["uri"][len("sqlite:///"):], db)  # the fixture's runs, where training would have put them
+    out = tmp_path / "report"
+    assert _job("compare_runs").main(["--experiment", EXP, "--out", str(out), "--no-mlflow-log"]) == 0
+    names = {r["name"] for r in json.loads((out / "report.json").read_text())["runs"]}
+    assert names == {"A", "B"}
+    # elsewhere the default store does not exist: refused by name, not created empty
+    monkeypatch.chdir(tmp_path / "report")
+    assert _job("compare_runs").main(["--experiment", EXP, "--out", str(tmp_path / "r2"), "--no-mlflow-log"]) == 2
+    err = capsys.readouterr().err
+    assert "does not exist (the default for experiment 'cmp'" in err and not (tmp_path / "report" / "runs").exists()
+
+
+def test_curve_titles_and_axes_are_named_as_the_paper_names_them():
+    """Readable names instead of MLflow keys: the metric as the paper writes it, the dataset, D_max."""
+    from types import SimpleNamespace
+
+    from pipeline.compare import curve_labels
+
+    run = SimpleNamespace(dataset="ddad", metrics={"val/max_depth_m": 200.0})
+    a1 = curve_labels("val/all/a1", "step", [run])
+    assert a1 == {"title": "Validation δ<1.25, all cameras, ddad, D_max 200 m", "xlabel": "training step",
+                  "ylabel": "δ<1.25"}
+    at80 = curve_labels("val_80m/all/abs_rel", "epoch", [run])
+    assert at80["title"] == "Validation AbsRel, all cameras, ddad, D_max 80 m" and at80["xlabel"] == "epoch"
+    assert curve_labels("train/depth", "step", [run])["ylabel"] == "sparse depth loss L_d"
+    for key in ("val/all/abs_rel", "val/all/a1", "train/loss"):  # no raw key left in what is drawn
+        assert key not in " ".join(curve_labels(key, "step", [run]).values())
