@@ -31,7 +31,7 @@ Members of sample ``<key>`` (schema version 2)
 All members but the JSONs and the images are optional; a member set is
 all-or-nothing per kind (every frame/camera or none).
 
-Why these encodings (measured, README "Data"): schema 1 stored depth, prior
+Why these encodings (measured, docs/benchmarks.md "Data benchmark"): schema 1 stored depth, prior
 and masks as PNGs, whose decoding cost more than the JPEGs (a dense 16-bit
 PNG for a LiDAR depth map that is ~1-5% points).  The values are the same
 ones: depth is still metres x 256 in uint16 (1/256 m steps up to 255.99 m),

@@ -30,7 +30,7 @@ def test_shipped_recipes():
     for c in (nus, ddad):  # the paper's optimiser recipe in the real datasets' ones
         assert (c.optim.name, c.optim.lr, c.train.epochs, c.schedule.warmup_epochs, c.data.batch_size) == \
             ("adam", 1e-4, 100, 5.0, 1)
-    # the CPU recipe: the same optimiser on a short schedule (README: Decisions)
+    # the CPU recipe: the same optimiser on a short schedule (docs/decisions.md)
     assert (syn.optim.name, syn.optim.lr, syn.train.epochs, syn.schedule.warmup_epochs, syn.data.batch_size) == \
         ("adam", 5e-4, 10, 0.25, 1)
     assert (nus.data.dataset, nus.model.max_depth) == ("nuscenes", 80.0)
@@ -267,7 +267,7 @@ def test_each_ablation_trains_a_step_through_the_job_and_is_recorded_for_the_com
 
 def test_switch_combinations_that_cannot_run_are_refused_before_any_write(tmp_path, synthetic_shards, capsys):
     """model.use_sam=false with the semantic loss on crashed at the first step: the job refuses it with exit 2,
-    naming the keys to change, before a run folder or an MLflow store exists.  The README's no-SAM
+    naming the keys to change, before a run folder or an MLflow store exists.  The no-SAM
     instruction (--ablation t3-1, or both keys) runs."""
     import importlib.util
 

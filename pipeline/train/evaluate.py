@@ -28,7 +28,7 @@ that step (tested).
   was allowed (issue 13.7).
 * Flip post-processing (``EvalSpec.flip``, SurroundDepth's protocol): a second forward pass
   on the horizontally mirrored images; the two inverse depths are blended by
-  ``flip_post_process`` (README "Evaluation protocol").
+  ``flip_post_process`` (docs/evaluation.md "Evaluation protocol").
 * Pictures: rank 0 renders the six-camera mosaic (``pipeline.vis.depth_mosaic``) of the same
   fixed samples at every evaluation: the first ``num_vis`` keys, in manifest order, of the
   shards rank 0 reads (chosen by key, not by "the first batches seen").
@@ -471,7 +471,8 @@ def _render(batch: dict, pred: torch.Tensor, gt: torch.Tensor, want: list[str] |
         d_min, d_max = (float(v) for v in batch["depth_range"][b])
         mosaic = depth_mosaic(batch["images"][b, 0].float().cpu().numpy(), pred[b, :, 0].numpy(),
                               gt[b, :, 0].numpy() if bool(batch["has_depth"][b]) else None,
-                              d_min=max(d_min, spec.min_depth), d_max=d_max, err_max=spec.vis_error_max)
+                              d_min=max(d_min, spec.min_depth), d_max=d_max, err_max=spec.vis_error_max,
+                              cameras=list(spec.cameras))
         path = vis_dir / f"step-{step:08d}" / f"{key}.png"
         write_png(path, mosaic)
         out.append(path)
