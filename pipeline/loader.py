@@ -71,10 +71,14 @@ construction), so the trainer can log "samples skipped".
 """
 from __future__ import annotations
 
+import atexit
+import functools
 import itertools
 import logging
 import math
+import os
 import random
+import weakref
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,7 +93,7 @@ from pipeline import schema, storage
 from pipeline.augment import ColorJitter
 from pipeline.schema import (G, N, OPTIONAL_KINDS, FramePair, SampleSlots, ShardChecksumError, ShardSchemaError,
                              decode_header, decode_pixels, decode_sample, mask_bytes)
-from pipeline.writer import ShardReadError, group_samples, iter_tar_stream, read_manifest
+from pipeline.writer import ShardReadError, _die_with_parent, group_samples, iter_tar_stream, read_manifest
 
 log = logging.getLogger(__name__)
 
@@ -881,8 +885,47 @@ def _keep_freed_memory() -> None:
         pass
 
 
-def _worker_init(_worker_id: int) -> None:
+def _worker_init(_worker_id: int, parent_pid: int | None = None) -> None:
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
     _keep_freed_memory()
+
+
+def _stop_workers(it) -> None:
+    """End the worker processes of DataLoader iterator ``it`` now (a no-op for an in-process one).
+
+    torch's own shutdown first (done event, a None to each index queue, a bounded join); then
+    SIGKILL for any worker still alive: a training job's workers are forked with SIGTERM blocked
+    (``trainer.sigterm_deferred``), so the ``terminate()`` that torch and multiprocessing's exit
+    handler send them does nothing, and multiprocessing's exit handler then waits for them for
+    ever (the hang of issue 20: the worker waiting on its index queue, the parent in waitpid)."""
+    workers = list(getattr(it, "_workers", ()))
+    if not workers:
+        return
+    from torch.utils.data import _utils as data_utils
+
+    if data_utils.python_exit_status is not True and data_utils.python_exit_status is not None:
+        try:
+            it._shutdown_workers()
+        except Exception:  # noqa: BLE001 - the workers are killed below whatever went wrong
+            pass
+    for w in workers:
+        if w.is_alive():
+            w.kill()
+    for w in workers:
+        w.join(timeout=5)
+
+
+# Every StreamingLoader with workers that may still run; ended before multiprocessing's own exit
+# handler joins them (atexit runs handlers last-registered first: this module is imported after
+# torch and multiprocessing registered theirs).
+_LOADERS: "weakref.WeakSet[StreamingLoader]" = weakref.WeakSet()
+
+
+@atexit.register
+def _stop_all_workers() -> None:
+    for loader in list(_LOADERS):
+        loader.close()
 
 
 class StreamingLoader:
@@ -900,6 +943,7 @@ class StreamingLoader:
         self.shards = read_shard_list(cfg.shards)
         self.stats = dict.fromkeys(STAT_KEYS, 0)
         self.stats_total = dict.fromkeys(STAT_KEYS, 0)
+        self._live: "weakref.WeakSet" = weakref.WeakSet()  # DataLoader iterators whose workers may run
         self.set_epoch(0)
 
     def set_epoch(self, epoch: int) -> None:
@@ -926,27 +970,45 @@ class StreamingLoader:
             cv2.setNumThreads(1)
         return DataLoader(
             FramePairStream(self.cfg, self.plan), batch_size=None, num_workers=nw,
-            persistent_workers=False, pin_memory=self.cfg.pin_memory, worker_init_fn=_worker_init if nw else None,
+            persistent_workers=False, pin_memory=self.cfg.pin_memory,
+            worker_init_fn=functools.partial(_worker_init, parent_pid=os.getpid()) if nw else None,
             prefetch_factor=self.cfg.prefetch_factor if nw > 0 else None,
         )
 
     def __iter__(self) -> Iterator[dict]:
         self.stats = dict.fromkeys(STAT_KEYS, 0)
         yielded = 0
-        for item in self._dataloader():
-            for k, v in item["stats"].items():
-                self.stats[k] += int(v)
-                self.stats_total[k] += int(v)
-            if item.get(STATS_ONLY):
-                continue
-            yielded += 1
-            # pinned like the rest of the batch when DataLoader pinned it (pin_memory and a GPU present)
-            yield materialize_deferred(item, pin=self.cfg.pin_memory and item["images"].is_pinned())
+        it = iter(self._dataloader())
+        if self.cfg.num_workers > 0:
+            self._live.add(it)
+            _LOADERS.add(self)
+        try:
+            for item in it:
+                for k, v in item["stats"].items():
+                    self.stats[k] += int(v)
+                    self.stats_total[k] += int(v)
+                if item.get(STATS_ONLY):
+                    continue
+                yielded += 1
+                # pinned like the rest of the batch when DataLoader pinned it (pin_memory and a GPU present)
+                yield materialize_deferred(item, pin=self.cfg.pin_memory and item["images"].is_pinned())
+        finally:  # also when the consumer stops early or the generator is collected
+            _stop_workers(it)
+            self._live.discard(it)
         if self.cfg.train and yielded != self.plan.n_batches:
             # the quotas make this impossible unless a worker died; a silent short
             # epoch would hang the other ranks in DDP, so fail loudly here instead
             raise RuntimeError(f"rank {self.rank} epoch {self.epoch}: {yielded} batches, "
                                f"expected {self.plan.n_batches}")
+
+    def close(self) -> None:
+        """End the worker processes of every iteration of this loader still open (an epoch left
+        half-way by an exception whose traceback still holds the iterator, a consumer that stopped
+        early).  Idempotent; the loader can be iterated again afterwards.  Every job calls it on
+        every way out (``trainer._train``, the atexit handler of this module for the rest)."""
+        for it in list(self._live):
+            _stop_workers(it)
+            self._live.discard(it)
 
 
 def distributed_rank_world() -> tuple[int, int]:

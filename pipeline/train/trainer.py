@@ -592,6 +592,13 @@ class Training:
         if final_eval is not None:  # after the save: a partial final evaluation fails the run, loses nothing
             check_complete(final_eval, self.cfg.eval.allow_partial)
 
+    def close_loaders(self) -> None:
+        """End every DataLoader worker of this run now (the loop's iterator may still be held by a
+        traceback).  Called on every way out of ``_train``."""
+        for loader in (self.train_loader, self.val_loader):
+            if loader is not None:
+                loader.close()
+
     def _due(self, every: int, step: int) -> bool:
         return bool(every) and step % every == 0 and step < self.stop_step
 
@@ -845,6 +852,9 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
         return train, val
 
     train_loader, val_loader = _agreed(acc, check_data)
+    cleanup.callback(train_loader.close)  # a failure before the loop: no worker outlives run()
+    if val_loader is not None:
+        cleanup.callback(val_loader.close)
     accum = cfg.train.grad_accum_steps
     batches = torch.tensor([len(train_loader), -len(train_loader)], device=acc.device)
     if world > 1:
@@ -970,6 +980,7 @@ def _train(t: Training) -> TrainResult:
         raise
     finally:
         t.console.close()
+        t.close_loaders()  # first: whatever failed, no worker outlives this call (issue 20)
         t.tracker.end(status)
         t.result.status = status
     r, st = t.result, t.state
