@@ -21,6 +21,13 @@ records the size and sha256 of every file, renames the temp folder to
 ``keep_last`` -> barrier.  A shared filesystem across nodes is assumed (as
 accelerate's own ``save_state`` does for the weights).
 
+Disk full (issue 20): before a save, rank 0 compares the free space of the checkpoint folder
+(``shutil.disk_usage``) with the size of the newest published checkpoint, and a write that fails
+for want of space (ENOSPC, or torch's ``unexpected pos`` / ``file write failed``) is caught on the
+rank it hits; either way every rank learns it through a collective, the half-written temp folder is
+removed, nothing is pruned, and ``CheckpointSpaceError`` names the folder, the bytes needed and free
+(the trainer: one line, exit 1, MLflow run FAILED).  The previous checkpoint is untouched.
+
 Why checksums: the COMPLETE marker proves the save finished, not that the bytes
 are still there.  A file truncated or rewritten later (a full disk, a node that
 lost power before the page cache reached the disk, a careless copy) would make
@@ -31,6 +38,7 @@ the newest checkpoint that passes.
 from __future__ import annotations
 
 import base64
+import errno
 import hashlib
 import json
 import os
@@ -56,6 +64,49 @@ _STEP_RE = re.compile(r"^step-(\d{8})$")
 
 class CheckpointError(UserError):
     """A checkpoint cannot be used (missing, incomplete, damaged, another world size); the message names it."""
+
+
+class CheckpointSpaceError(RuntimeError):
+    """No room for a checkpoint in ``folder``: ``needed`` bytes (before the save: the newest checkpoint's
+    size; at the write: more than the ``needed`` bytes written before the disk filled), ``free`` bytes
+    free before the save.  A training failure (exit 1); the previous checkpoint is intact."""
+
+    def __init__(self, folder: Path, name: str, needed: int, free: int, previous: Path | None, at_write: bool):
+        self.folder, self.needed, self.free, self.previous = Path(folder), int(needed), int(free), previous
+        keep = (f"the previous checkpoint {previous.name} is intact (--resume auto continues from it once there "
+                f"is room)" if previous is not None else "there is no earlier checkpoint")
+        if at_write:
+            what = (f"the disk filled while writing it: it needs more than the {needed} bytes written, {free} were "
+                    f"free before the save; the half-written checkpoint was removed")
+        else:
+            what = (f"it needs about {needed} bytes (the size of {previous.name}), {free} are free; nothing was "
+                    f"written")
+        super().__init__(f"no space for checkpoint {name} in {str(folder)!r}: {what}, {keep}. Free space there, "
+                         f"or lower checkpoint.keep_last")
+
+
+_DISK_FULL_TEXT = ("No space left", "unexpected pos", "file write failed", "StorageFull", "Disk quota exceeded",
+                   "File too large", "FileTooLarge")
+
+
+def is_disk_full(e: BaseException) -> bool:
+    """Whether ``e`` (or what caused it) is a write that failed for want of space: ENOSPC / EDQUOT / EFBIG
+    (a quota, a file size limit), or the way torch's zip writer (``unexpected pos``, ``file write
+    failed``) and safetensors (``StorageFull``) say it."""
+    seen = 0
+    while e is not None and seen < 8:
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            return True
+        if any(t in str(e) for t in _DISK_FULL_TEXT):
+            return True
+        e, seen = e.__cause__ or e.__context__, seen + 1
+    return False
+
+
+def folder_bytes(folder: str | os.PathLike) -> int:
+    """Bytes of every file under ``folder`` (0 if it does not exist)."""
+    folder = Path(folder)
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) if folder.is_dir() else 0
 
 
 class CheckpointDamaged(CheckpointError):
@@ -279,37 +330,98 @@ class CheckpointManager:
         self.accelerator = accelerator
         self.keep_last = keep_last
 
-    def save(self, step: int, train_state: dict[str, Any], config_yaml: str) -> Path:
-        """Write checkpoint ``step-<step>``; returns its path.  Collective."""
+    def save(self, step: int, train_state: dict[str, Any], config_yaml: str, before_publish=None) -> Path:
+        """Write checkpoint ``step-<step>``; returns its path.  Collective.
+
+        ``before_publish()`` runs on rank 0 once every file is written, before the checkpoint is
+        renamed into place (the trainer spools the MLflow metrics it makes durable there).
+        Raises ``CheckpointSpaceError`` on every rank when there is no room (checked before the save
+        against the newest checkpoint's size, and caught at the write), after removing the temp folder."""
         from accelerate.utils import gather_object
 
         acc = self.accelerator
         final = self.root / checkpoint_name(step)
         tmp = self.root / f".tmp-{checkpoint_name(step)}"
+        previous = latest_complete(self.root) if acc.is_main_process else None
+        need, free = (folder_bytes(previous) if previous is not None else 0), 0
+        refused = None
         if acc.is_main_process:
             self.root.mkdir(parents=True, exist_ok=True)
             if tmp.exists():
                 shutil.rmtree(tmp)
-            tmp.mkdir()
+            free = shutil.disk_usage(self.root).free
+            if need > free:
+                refused = (need, free)
+            else:
+                tmp.mkdir()
+        refused = self._from_main(refused)
+        if refused is not None:
+            raise CheckpointSpaceError(self.root, final.name, *refused, previous, at_write=False)
         acc.wait_for_everyone()
-        acc.save_state(str(tmp))
+
+        def failed(stage: str, error: BaseException | None) -> None:
+            """Every rank learns whether the stage failed on any rank (one collective); then all raise."""
+            report = None if error is None else (is_disk_full(error), f"{type(error).__name__}: {error}")
+            reports = gather_object([report]) if acc.num_processes > 1 else [report]
+            bad = [(r, x) for r, x in enumerate(reports) if x is not None]
+            if not bad:
+                return
+            written = 0
+            if acc.is_main_process:
+                written = folder_bytes(tmp)
+                shutil.rmtree(tmp, ignore_errors=True)
+            if any(full for _, (full, _) in bad):
+                raise CheckpointSpaceError(self.root, final.name, written, free, previous, at_write=True) from error
+            if error is not None:
+                raise error
+            rank, (_, text) = bad[0]
+            raise RuntimeError(f"checkpoint {final.name}: rank {rank} failed while {stage}: {text}")
+
+        error = None
+        try:
+            acc.save_state(str(tmp))
+        except Exception as e:  # noqa: BLE001 - every rank must learn it (failed), not only this one
+            error = e
+        failed("writing the model and optimizer state", error)
         # gather_object concatenates lists: one dict per rank, in rank order.
         rngs = gather_object([capture_rng()])
         acc.wait_for_everyone()
+        error = None
         if acc.is_main_process:
-            state = dict(train_state)
-            state["rng"] = rngs
-            state["world_size"] = acc.num_processes
-            write_atomic(tmp / TRAIN_STATE, json.dumps(state, indent=1))
-            write_atomic(tmp / CONFIG, config_yaml)
-            marker = json.dumps({"step": step, "files": file_records(tmp)}, indent=1)
-            if final.exists():  # re-saving a step (e.g. the end of a run that just saved it)
-                shutil.rmtree(final)
-            os.replace(tmp, final)
-            write_atomic(final / COMPLETE, marker)
+            try:
+                state = dict(train_state)
+                state["rng"] = rngs
+                state["world_size"] = acc.num_processes
+                write_atomic(tmp / TRAIN_STATE, json.dumps(state, indent=1))
+                write_atomic(tmp / CONFIG, config_yaml)
+                if before_publish is not None:
+                    before_publish()
+                marker = json.dumps({"step": step, "files": file_records(tmp)}, indent=1)
+                if final.exists():  # re-saving a step (e.g. the end of a run that just saved it)
+                    shutil.rmtree(final)
+                os.replace(tmp, final)
+                try:
+                    write_atomic(final / COMPLETE, marker)
+                except Exception:  # (a kill leaves it published without its marker: never resumed from)
+                    os.replace(final, tmp)  # unpublished again: removed by failed()
+                    raise
+            except Exception as e:  # noqa: BLE001
+                error = e
+        failed("publishing it", error)
+        if acc.is_main_process:
             self._prune()
         acc.wait_for_everyone()
         return final
+
+    def _from_main(self, value):
+        """Rank 0's ``value`` on every rank (collective when there are several)."""
+        if self.accelerator.num_processes == 1:
+            return value
+        from accelerate.utils import broadcast_object_list
+
+        holder = [value]
+        broadcast_object_list(holder, from_process=0)
+        return holder[0]
 
     def _prune(self) -> None:
         done = list_complete(self.root)

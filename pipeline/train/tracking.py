@@ -18,16 +18,40 @@
   explicit ``--resume`` of an older checkpoint) logs steps again; every resume is
   recorded in the run's tags (``resume.<n>``), and ``metric_history`` gives
   readers one value per step, the latest.
+* Outages (issue 20): tracking never stops training.  The run's MLflow client
+  retries a request twice with a short back-off and gives up after
+  ``HTTP_TIMEOUT_S`` (mlflow's defaults, 7 retries and 120 s, would make every
+  request of an outage cost minutes); ``MLFLOW_HTTP_REQUEST_*`` set by the
+  operator win.  A failed request prints ONE warning line for the outage (and one
+  when the store answers again), and while it lasts requests are tried again at
+  most every ``RETRY_S`` seconds.  Metrics (and tags) never go straight to the
+  server: at each checkpoint the held ones are written to the run folder's
+  durable spool (``tracking-spool/step-XXXXXXXX.json``, atomically, just before
+  the checkpoint is published; ``spool``), then the spool is sent, oldest first,
+  each file removed once the store took it (``send_spool``).  What the store
+  could not take waits there for the next checkpoint, the end of the run, or the
+  next launch (``--resume auto``), which first drops the spool files of steps
+  after the checkpoint it resumes from (those steps are trained and logged
+  again) and sends the rest.  A file sent twice (the store took it, the answer
+  was lost) adds nothing: it carries the metrics' original timestamps, and the
+  store keeps one row per (key, step, timestamp, value).  Text and artifact
+  uploads attempted during an outage are skipped (their files are in the run
+  folder: ``config.yaml``, ``eval/``, ``vis/``).
+* ``check_reachable`` (before any step): a tracking server that does not answer
+  refuses the run (``TrackingError``, exit 2, naming the URI).
 * ``end(status)``: FINISHED, FAILED or KILLED.
 """
 from __future__ import annotations
 
 import json
 import os
+import re
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
+from pipeline.fileio import write_atomic
 from pipeline.train.errors import TrackingError
 
 # The pictures moved to pipeline/vis.py (one module for the trainer, evaluate, infer and
@@ -35,6 +59,18 @@ from pipeline.train.errors import TrackingError
 from pipeline.vis import colorize_depth, colorize_error, depth_mosaic, write_png  # noqa: F401
 
 MLFLOW_STATUSES = ("FINISHED", "FAILED", "KILLED")
+SPOOL_DIR = "tracking-spool"  # in the run folder
+_SPOOL_RE = re.compile(r"^step-(\d{8})\.json$")
+# The run's MLflow client: a request to a server that is gone fails in about 2 s (measured: refused
+# connection, 2 retries, back-off factor 1) or HTTP_TIMEOUT_S for one that hangs; set unless the
+# operator set them.
+HTTP_RETRIES, HTTP_BACKOFF, HTTP_TIMEOUT_S = 2, 1, 10
+RETRY_S = 30.0  # during an outage, requests are tried again at most this often (the end of the run always tries)
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(getattr(e, "message", None) or e).strip().splitlines()
+    return (text[0] if text else type(e).__name__)[:300]
 
 
 def default_tracking_uri(job_dir: str | os.PathLike) -> str:
@@ -88,16 +124,60 @@ class Tracker:
         self.run_id: str | None = None
         self.client = None
         self._active = False
-        self._pending: list = []  # mlflow.entities.Metric not yet flushed
+        self._pending: list = []  # mlflow.entities.Metric not yet spooled
+        self._pending_tags: dict[str, str] = {}  # tags the store did not take: spooled with the metrics
         self.previous_status: str | None = None  # of a re-opened run, before this launch set it RUNNING
+        self.spool_dir: Path | None = None  # <run folder>/tracking-spool, set by attach()
+        self._down = False  # an outage is going on (warned once)
+        self._retry_at = 0.0  # time.monotonic() before which requests are not tried during an outage
 
     @property
     def is_logger(self) -> bool:
         return self.enabled and self.accelerator.is_main_process
 
+    def attach(self, run_dir: str | os.PathLike) -> None:
+        """Keep the spool in ``run_dir`` (rank 0 writes it)."""
+        self.spool_dir = Path(run_dir) / SPOOL_DIR
+
+    def check_reachable(self) -> None:
+        """TrackingError unless the tracking server answers (rank 0, before any step; writes nothing).
+        Local stores (sqlite, files) are created on demand and not checked here."""
+        if not self.is_logger or not self.tracking_uri.startswith(("http://", "https://")):
+            return
+        try:
+            self._client().search_experiments(max_results=1)
+        except Exception as e:  # noqa: BLE001 - any failure to answer refuses the run
+            raise TrackingError(f"cannot reach the MLflow tracking server {self.tracking_uri!r} ({_first_line(e)}); "
+                                f"start it, or point MLFLOW_TRACKING_URI at one that answers (no step was run)") from None
+
+    def _try(self, what: str, fn, *args, force: bool = False, **kw) -> bool:
+        """``fn(*args, **kw)``; False (after ONE warning line per outage) when the store does not take it.
+        During an outage nothing is tried before ``RETRY_S`` has passed, unless ``force``."""
+        if self._down and not force and time.monotonic() < self._retry_at:
+            return False
+        try:
+            fn(*args, **kw)
+        except Exception as e:  # noqa: BLE001 - tracking must never stop training
+            if not self._down:
+                where = f"; metrics wait in {self.spool_dir}" if self.spool_dir is not None else ""
+                print(f"warning: MLflow tracking store {self.tracking_uri} did not take {what} ({_first_line(e)}): "
+                      f"training goes on{where} and are sent when it answers again or at the next --resume auto; "
+                      f"text and artifact uploads are skipped meanwhile (their files are in the run folder)",
+                      file=sys.stderr, flush=True)
+            self._down = True
+            self._retry_at = time.monotonic() + RETRY_S
+            return False
+        if self._down:
+            print(f"MLflow tracking store {self.tracking_uri} answers again", file=sys.stderr, flush=True)
+            self._down = False
+        return True
+
     def _client(self):
         if self.client is None:
             os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+            os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", str(HTTP_RETRIES))
+            os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", str(HTTP_BACKOFF))
+            os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", str(HTTP_TIMEOUT_S))
             from mlflow import MlflowClient
 
             self.client = MlflowClient(tracking_uri=self.tracking_uri)
@@ -125,39 +205,58 @@ class Tracker:
         """Open (or re-open, when resuming) the run on rank 0; returns the run id on every rank."""
         from accelerate.utils import broadcast_object_list
 
-        holder = [None]
+        holder = [(None, None)]  # (run id, error): the error is raised on every rank
         if self.is_logger:
-            client = self._client()
-            if resume_run_id:
-                self.previous_status = self.check_resumable(resume_run_id).info.status
-                client.update_run(resume_run_id, status="RUNNING")
-                self.run_id = resume_run_id
-            else:
-                exp = client.get_experiment_by_name(self.experiment)
-                if exp is None:
-                    loc = self.artifact_root.resolve().as_uri() if self.artifact_root is not None else None
-                    exp_id = client.create_experiment(self.experiment, artifact_location=loc)
-                else:
-                    exp_id = exp.experiment_id
-                self.run_id = client.create_run(exp_id, run_name=run_name, tags=tags or {}).info.run_id
-            self._active = True
-            holder[0] = self.run_id
+            try:
+                self._open(run_name, resume_run_id, tags)
+                holder[0] = (self.run_id, None)
+            except TrackingError as e:
+                holder[0] = (None, str(e))
+            except Exception as e:  # noqa: BLE001 - the run is refused before any step (exit 2)
+                holder[0] = (None, f"cannot open an MLflow run in {self.tracking_uri!r} ({_first_line(e)}); start "
+                                   f"the tracking server, or point MLFLOW_TRACKING_URI at one that answers "
+                                   f"(no step was run)")
         if self.accelerator.num_processes > 1:
             broadcast_object_list(holder, from_process=0)
-        self.run_id = holder[0]
+        self.run_id, error = holder[0]
+        if error is not None:
+            raise TrackingError(error)
         return self.run_id
+
+    def _open(self, run_name: str, resume_run_id: str | None, tags: dict[str, str] | None) -> None:
+        client = self._client()
+        if resume_run_id:
+            self.previous_status = self.check_resumable(resume_run_id).info.status
+            client.update_run(resume_run_id, status="RUNNING")
+            self.run_id = resume_run_id
+        else:
+            exp = client.get_experiment_by_name(self.experiment)
+            if exp is None:
+                loc = self.artifact_root.resolve().as_uri() if self.artifact_root is not None else None
+                exp_id = client.create_experiment(self.experiment, artifact_location=loc)
+            else:
+                exp_id = exp.experiment_id
+            self.run_id = client.create_run(exp_id, run_name=run_name, tags=tags or {}).info.run_id
+        self._active = True
 
     def record_resume(self, step: int, checkpoint: str | None) -> int | None:
         """Record a resume at ``step`` in the run's tags (``resumes``: how many; ``resume.<n>``: JSON with
         step, time and checkpoint).  Returns the last step the run had already logged metrics for
         (``train/lr``, logged every log interval), when that is beyond ``step``: those steps are
-        logged again (``metric_history`` keeps the latest)."""
+        logged again (``metric_history`` keeps the latest).  Call after ``send_spool``."""
         if not self._active:
             return None
-        client = self._client()
-        run = client.get_run(self.run_id)
-        n = int(run.data.tags.get("resumes", "0")) + 1
-        logged = max((m.step for m in client.get_metric_history(self.run_id, "train/lr")), default=0)
+        found: dict = {}
+
+        def read():
+            client = self._client()
+            found["run"] = client.get_run(self.run_id)
+            found["logged"] = max((m.step for m in client.get_metric_history(self.run_id, "train/lr")), default=0)
+
+        if not self._try("the run's resume record", read):
+            return None
+        n = int(found["run"].data.tags.get("resumes", "0")) + 1
+        logged = found["logged"]
         record = {"step": step, "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "checkpoint": checkpoint,
                   "previous_status": self.previous_status, "logged_up_to": logged}
         self.set_tags({"resumes": n, f"resume.{n}": json.dumps(record)})
@@ -169,15 +268,20 @@ class Tracker:
             return []
         from mlflow.entities import Param
 
-        existing = self.client.get_run(self.run_id).data.params
-        changed = [k for k, v in params.items() if k in existing and existing[k] != str(v)[:6000]]
-        new = [Param(k, str(v)[:6000]) for k, v in params.items() if k not in existing]
-        if new:
-            self.client.log_batch(self.run_id, params=new)
+        changed: list[str] = []
+
+        def send():
+            existing = self.client.get_run(self.run_id).data.params
+            changed.extend(k for k, v in params.items() if k in existing and existing[k] != str(v)[:6000])
+            new = [Param(k, str(v)[:6000]) for k, v in params.items() if k not in existing]
+            if new:
+                self.client.log_batch(self.run_id, params=new)
+
+        self._try("the run's params", send)
         return changed
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
-        """Hold ``metrics`` of ``step`` (stamped now) until ``flush``."""
+        """Hold ``metrics`` of ``step`` (stamped now) until ``spool``."""
         if not self._active or not metrics:
             return
         from mlflow.entities import Metric
@@ -185,38 +289,110 @@ class Tracker:
         ts = int(time.time() * 1000)
         self._pending.extend(Metric(k, float(v), ts, int(step)) for k, v in metrics.items())
 
-    def flush(self) -> None:
-        """Send the held metrics (call when their steps are durable: after a checkpoint, at the end)."""
-        if not self._active:
+    # -- the spool -------------------------------------------------------------------------------
+
+    def spool_files(self) -> list[tuple[int, Path]]:
+        """``[(step, path), ...]`` of the spool, oldest first."""
+        if self.spool_dir is None or not self.spool_dir.is_dir():
+            return []
+        found = [(int(m.group(1)), p) for p in self.spool_dir.iterdir() if (m := _SPOOL_RE.match(p.name))]
+        return sorted(found)
+
+    def spool(self, step: int) -> None:
+        """Write the held metrics and tags to ``tracking-spool/step-<step>.json`` (atomically) and forget
+        them.  The trainer calls it just before it publishes checkpoint ``step`` (rank 0)."""
+        if not self._active or self.spool_dir is None:
             self._pending.clear()
+            self._pending_tags.clear()
             return
+        if not self._pending and not self._pending_tags:
+            return
+        record = {"run_id": self.run_id, "step": int(step),
+                  "metrics": [[m.key, m.value, m.timestamp, m.step] for m in self._pending],
+                  "tags": dict(self._pending_tags)}
+        path = self.spool_dir / f"step-{step:08d}.json"
+        if path.exists():  # re-saving a step: keep what the earlier save spooled too
+            old = json.loads(path.read_text())
+            record["metrics"] = old["metrics"] + record["metrics"]
+            record["tags"] = {**old.get("tags", {}), **record["tags"]}
+        write_atomic(path, json.dumps(record))
+        self._pending.clear()
+        self._pending_tags.clear()
+
+    def drop_spool_after(self, step: int) -> list[int]:
+        """Remove the spool files of steps after ``step`` (a resume from checkpoint ``step`` trains and
+        logs those steps again).  Returns their steps."""
+        dropped = []
+        for s, path in self.spool_files():
+            if s > step:
+                path.unlink(missing_ok=True)
+                dropped.append(s)
+        return dropped
+
+    def send_spool(self, *, force: bool = False) -> bool:
+        """Send the spool to the store, oldest file first, each removed once the store took it (to the
+        MLflow run it names).  True when the spool is empty afterwards."""
+        if not self.is_logger or self.client is None:
+            return not self.spool_files()
+        from mlflow.entities import Metric, RunTag
+
+        for _, path in self.spool_files():
+            record = json.loads(path.read_text())
+            metrics = [Metric(k, float(v), int(ts), int(st)) for k, v, ts, st in record["metrics"]]
+            tags = [RunTag(k, str(v)) for k, v in record.get("tags", {}).items()]
+            # the client splits a long batch into requests MLflow takes
+            if not self._try(f"the metrics spooled in {path.name}", self.client.log_batch, record["run_id"],
+                             metrics=metrics, tags=tags, force=force):
+                return False
+            path.unlink()
+            force = False  # the store answered: no need to force the next file
+        return True
+
+    def flush(self, force: bool = True) -> None:
+        """Send the held metrics straight away, not through the spool (the end of a failed run: they are
+        not durable, a resume trains their steps again); dropped if the store does not take them."""
         pending, self._pending = self._pending, []
-        if pending:
-            self.client.log_batch(self.run_id, metrics=pending)  # the client splits it into requests MLflow takes
+        if self._active and pending:
+            self._try("the last metrics", self.client.log_batch, self.run_id, metrics=pending, force=force)
 
     def set_tags(self, tags: dict[str, Any]) -> None:
+        """Set tags now; those the store does not take go to the spool with the next checkpoint."""
         if not self._active or not tags:
             return
         from mlflow.entities import RunTag
 
-        self.client.log_batch(self.run_id, tags=[RunTag(k, str(v)) for k, v in tags.items()])
+        tags = {k: str(v) for k, v in tags.items()}
+        if not self._try("tags", self.client.log_batch, self.run_id, tags=[RunTag(k, v) for k, v in tags.items()]):
+            self._pending_tags.update(tags)
 
     def log_artifact(self, local_path: str | os.PathLike, artifact_path: str | None = None) -> None:
         if self._active:
-            self.client.log_artifact(self.run_id, str(local_path), artifact_path)
+            self._try(f"the artifact {Path(local_path).name}", self.client.log_artifact, self.run_id,
+                      str(local_path), artifact_path)
 
     def log_text(self, text: str, artifact_file: str) -> None:
         if self._active:
-            self.client.log_text(self.run_id, text, artifact_file)
+            self._try(f"the artifact {artifact_file}", self.client.log_text, self.run_id, text, artifact_file)
 
     def end(self, status: str) -> None:
-        """Flush what is held, then mark the run ``status``."""
+        """Send the spool and what is held, then mark the run ``status``; never raises for the store.
+        What the store did not take stays in the spool, and the console says so."""
         if status not in MLFLOW_STATUSES:
             raise ValueError(f"Tracker.end: status must be one of {MLFLOW_STATUSES}, got {status!r}")
-        if self._active:
-            try:
-                self.flush()
-            finally:
-                self.client.set_terminated(self.run_id, status=status)
-                self._active = False
-
+        if not self._active:
+            return
+        try:
+            if self._pending_tags:  # tags held since the last checkpoint (an outage): spooled at no step
+                self.spool(max([s for s, _ in self.spool_files()], default=0))
+            emptied = self.send_spool(force=True)  # the one request that waits for a store still away
+            self.flush(force=emptied)
+            self._try(f"the run's status {status}", self.client.set_terminated, self.run_id, status=status,
+                      force=emptied)
+            if not emptied:
+                left = self.spool_files()
+                print(f"note: the metrics of {len(left)} checkpoint interval(s) (up to step {left[-1][0]}) wait in "
+                      f"{self.spool_dir}: the next launch of this run with --resume auto sends them "
+                      f"(MLflow run {self.run_id} stays {'RUNNING' if self._down else status} until then)",
+                      file=sys.stderr, flush=True)
+        finally:
+            self._active = False

@@ -60,7 +60,7 @@ from pipeline.loader import STAT_KEYS, LoaderConfig, batch_to_device, build_load
 from pipeline import storage
 from pipeline.schema import CAMERA_RINGS
 from pipeline.fileio import write_atomic
-from pipeline.train.checkpoint import CheckpointManager
+from pipeline.train.checkpoint import CheckpointManager, CheckpointSpaceError
 from pipeline.train.config import ConfigError, TrainConfig, check_weight_files, flatten, to_yaml
 from pipeline.train.errors import DataError, UserError
 from pipeline.train.evaluate import EvalSpec, PartialEvaluationError, check_complete, evaluate, publish
@@ -778,13 +778,14 @@ class Training:
         return res
 
     def _save(self, step: int) -> None:
-        """Checkpoint ``step`` (collective), then send MLflow the metrics it made durable."""
+        """Checkpoint ``step`` (collective); the metrics it makes durable are spooled in the run folder
+        just before it is published, then the spool is sent to MLflow (tracking.py: outages)."""
         train_state = self.state.to_dict()
         train_state["seed"] = self.cfg.train.seed
         train_state["steps_per_epoch"] = self.steps_per_epoch
-        path = self.ckpt.save(step, train_state, self.config_yaml)
+        path = self.ckpt.save(step, train_state, self.config_yaml, before_publish=lambda: self.tracker.spool(step))
         self.last_saved = step
-        self.tracker.flush()
+        self.tracker.send_spool()
         if self.main:
             self.console.line(f"checkpoint {path}")
 
@@ -878,11 +879,13 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
                       artifact_root=local_artifact_root(uri))
 
     def decide() -> RunPlan:
+        tracker.check_reachable()  # a tracking server that does not answer: refused before anything is written
         plan, lock = plan_run(runs_dir=cfg.runs_dir, job=cfg.job,
                               run=cfg.run or datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S"),
                               resume=cfg.checkpoint.resume, fork=cfg.checkpoint.fork, world_size=world,
                               tracking_uri=tracking_uri, default_store=default_store)
         cleanup.callback(lock.release)  # held until run() returns; the OS releases it if the process dies
+        tracker.attach(plan.run_dir)
         if plan.mlflow_run_id:
             tracker.check_resumable(plan.mlflow_run_id)
         return plan
@@ -944,6 +947,14 @@ def _open_run(t: Training) -> None:
         write_atomic(t.run_dir / "config.yaml", t.config_yaml)
     if tracker.is_logger:
         step = t.state.step
+        # the spool of an earlier launch: steps after this checkpoint are trained (and logged) again, the rest is sent
+        dropped = tracker.drop_spool_after(step)
+        if dropped:
+            print(f"note: spooled metrics of steps after {step} (up to {dropped[-1]}, not in a durable checkpoint) "
+                  f"dropped: those steps are trained and logged again", flush=True)
+        spooled = len(tracker.spool_files())
+        if spooled and tracker.send_spool(force=True):
+            print(f"sent the metrics of {spooled} checkpoint interval(s) that waited in {tracker.spool_dir}", flush=True)
         if plan.mlflow_run_id is not None:  # an existing MLflow run continues: a resume, or a restart at 0
             logged = tracker.record_resume(step, str(t.resume_from) if t.resume_from else None)
             if logged is not None:
@@ -1057,7 +1068,7 @@ def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
         if say:
             print(f"error: {e}", file=sys.stderr)
         return 2
-    except NonFiniteError as e:
+    except (NonFiniteError, CheckpointSpaceError) as e:
         if say:
             print(f"error: {e}", file=sys.stderr)
         return 1
