@@ -486,7 +486,7 @@ def small_checkpoint(tmp_path_factory):
     """A complete checkpoint of a small random synthetic model (test_infer's), for evaluate and infer."""
     from test_infer import write_checkpoint
 
-    return write_checkpoint(tmp_path_factory.mktemp("ckpt") / "run", "synthetic.yaml", {"use_sam": False})
+    return write_checkpoint(tmp_path_factory.mktemp("ckpt") / "run", "synthetic.yaml", {})
 
 
 def _start(tmp_path, script, *args, park=None) -> tuple[subprocess.Popen, Path]:
@@ -519,7 +519,7 @@ def test_sigterm_to_a_job_leaves_no_child_process(job, world, tmp_path, small_ch
     shards = world / "shards"
     if job == "evaluate":
         proc, marker = _start(tmp_path, "evaluate.py", "--checkpoint", str(small_checkpoint), "--shards",
-                              str(shards / "val"), "--num-workers", "1", "--no-mlflow", "--no-progress",
+                              str(shards / "train"), "--split", "train", "--num-workers", "1", "--no-mlflow", "--no-progress",
                               "--out", str(tmp_path / "out"), park=1)
     elif job == "infer":
         proc, marker = _start(tmp_path, "infer.py", "--checkpoint", str(small_checkpoint), "--shards",
@@ -536,9 +536,9 @@ def test_sigterm_to_a_job_leaves_no_child_process(job, world, tmp_path, small_ch
                               "--scenes", "4", "--frames-per-scene", "4", "--samples-per-shard", "2",
                               "--workers", "2", "--no-progress")
     log = tmp_path / "job.log"
-    if job == "build_shards":  # the two spawned workers are up (and building)
-        _wait_for(lambda: len([p for p in _tree(proc.pid)[1:] if "spawn_main" in " ".join(p.cmdline())]) >= 2,
-                  proc, "two shard workers", log)
+    if job == "build_shards":  # both spawned workers are building a shard (each writes <shard>.tmp-<its pid>)
+        _wait_for(lambda: len({p.name.split(".tmp-")[1] for p in (tmp_path / "shards").glob("*.tmp-*")}) >= 2,
+                  proc, "two shard workers building", log)
     else:
         _wait_for(marker.exists, proc, "the park at batch 1", log)
     kids = _tree(proc.pid)[1:]
@@ -551,4 +551,6 @@ def test_sigterm_to_a_job_leaves_no_child_process(job, world, tmp_path, small_ch
     except subprocess.TimeoutExpired:
         pytest.fail(f"{job} did not end within 120 s of SIGTERM\n{log.read_text()[-4000:]}")
     assert rc == (143 if job == "train" else -signal.SIGTERM), log.read_text()[-4000:]
-    assert_gone(kids, timeout=10)
+    # within 2 s of the job's end: a worker left to torch's own watchdog (which polls its parent every
+    # 5 s while it waits for work) or to a queue's EOF would not make it; one that dies with its parent does
+    assert_gone(kids, timeout=2)

@@ -103,6 +103,14 @@ def is_disk_full(e: BaseException) -> bool:
     return False
 
 
+def _nearly_full(folder: Path) -> bool:
+    """Under 16 MiB free where ``folder`` lives (after a write failed there: it failed for want of room)."""
+    try:
+        return shutil.disk_usage(folder).free < 16 << 20
+    except OSError:
+        return False
+
+
 def folder_bytes(folder: str | os.PathLike) -> int:
     """Bytes of every file under ``folder`` (0 if it does not exist)."""
     folder = Path(folder)
@@ -361,7 +369,10 @@ class CheckpointManager:
 
         def failed(stage: str, error: BaseException | None) -> None:
             """Every rank learns whether the stage failed on any rank (one collective); then all raise."""
-            report = None if error is None else (is_disk_full(error), f"{type(error).__name__}: {error}")
+            # full: the error says so, or whatever it says, the folder's filesystem has (almost) no room left
+            # (torch's writer may report ENOSPC as "basic_ios::clear: iostream error")
+            report = None if error is None else (is_disk_full(error) or _nearly_full(self.root),
+                                                 f"{type(error).__name__}: {error}")
             reports = gather_object([report]) if acc.num_processes > 1 else [report]
             bad = [(r, x) for r, x in enumerate(reports) if x is not None]
             if not bad:
