@@ -321,10 +321,11 @@ class Tracker:
 
     def drop_spool_after(self, step: int) -> list[int]:
         """Remove the spool files of steps after ``step`` (a resume from checkpoint ``step`` trains and
-        logs those steps again).  Returns their steps."""
+        logs those steps again), and those of another MLflow run (a forked copy of a run folder: the
+        original's folder keeps its own spool).  Returns their steps."""
         dropped = []
         for s, path in self.spool_files():
-            if s > step:
+            if s > step or json.loads(path.read_text()).get("run_id") != self.run_id:
                 path.unlink(missing_ok=True)
                 dropped.append(s)
         return dropped

@@ -950,8 +950,10 @@ def _open_run(t: Training) -> None:
         # the spool of an earlier launch: steps after this checkpoint are trained (and logged) again, the rest is sent
         dropped = tracker.drop_spool_after(step)
         if dropped:
-            print(f"note: spooled metrics of steps after {step} (up to {dropped[-1]}, not in a durable checkpoint) "
-                  f"dropped: those steps are trained and logged again", flush=True)
+            print(f"note: spooled metrics up to step {dropped[-1]} dropped: "
+                  + ("they belong to the MLflow run this folder was forked from" if plan.forked_from is not None
+                     else f"steps after {step} had no durable checkpoint, they are trained and logged again"),
+                  flush=True)
         spooled = len(tracker.spool_files())
         if spooled and tracker.send_spool(force=True):
             print(f"sent the metrics of {spooled} checkpoint interval(s) that waited in {tracker.spool_dir}", flush=True)
