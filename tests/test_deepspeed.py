@@ -161,7 +161,8 @@ def test_zero2_two_cpu_processes(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
            "--master_port", str(_free_port()), str(script), str(tmp_path), str(tmp_path / "shipped.json")]
-    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=400)
+    # a deadline against a hang, not a speed limit: 207 s measured beside a CPU hog (load 10 on 2 cores)
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200)
     files = [tmp_path / f"rank{r}.json" for r in range(2)]
     if not all(f.is_file() for f in files):
         pytest.fail(f"ranks did not finish (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")

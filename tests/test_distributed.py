@@ -164,13 +164,13 @@ def test_two_process_ddp_run_stopped_by_sigterm_on_one_rank_then_resumed(tmp_pat
     try:
         t0 = time.monotonic()
         while not (out1 / "parked").exists():
-            if proc.poll() is not None or time.monotonic() - t0 > 240:
+            if proc.poll() is not None or time.monotonic() - t0 > 600:  # start-up of 2 ranks on a loaded machine
                 pytest.fail(f"rank 1 did not park (rc {proc.poll()}):\n{(out1 / 'launcher.log').read_text()[-8000:]}")
             time.sleep(0.05)
         os.kill(int((out1 / "parked").read_text()), signal.SIGTERM)
         (out1 / "release").write_text("")
         try:
-            proc.wait(timeout=240)  # a rank left waiting in a collective would hang here
+            proc.wait(timeout=600)  # a rank left waiting in a collective would hang here (not a speed limit)
         except subprocess.TimeoutExpired:
             pytest.fail(f"launch 1 hung after the SIGTERM:\n{(out1 / 'launcher.log').read_text()[-8000:]}")
     finally:
@@ -188,7 +188,7 @@ def test_two_process_ddp_run_stopped_by_sigterm_on_one_rank_then_resumed(tmp_pat
     out2.mkdir()
     proc = _launch(tmp_path, script, out2, overrides, env)
     try:
-        proc.wait(timeout=300)
+        proc.wait(timeout=900)  # 4 steps, 2 evaluations, 2 checkpoints on 2 ranks: minutes under load
     except subprocess.TimeoutExpired:
         pass
     finally:

@@ -165,7 +165,7 @@ class Job:
     def output(self) -> str:
         return f"--- stdout\n{self.out.read_text()[-4000:]}\n--- stderr\n{self.err.read_text()[-6000:]}"
 
-    def parked(self, i=0, timeout=300) -> int:
+    def parked(self, i=0, timeout=600) -> int:
         marker = Path(f"{self.marker}.{i}")
         t0 = time.monotonic()
         while not marker.exists():
@@ -241,6 +241,7 @@ def test_a_failure_inside_the_loop_ends_the_process_and_its_workers_within_secon
     rc, took = job.wait(timeout=90)
     assert rc == 1, job.output()
     assert "injected failure at loss call 3" in job.err.read_text(), job.output()
+    print(f"the failed run exited {took:.1f} s after its failure was released")  # (pytest -s shows it)
     assert took < 60, f"the failed run took {took:.0f} s to exit"
     assert_gone(kids, timeout=5)
     [run] = _runs(uri, tmp_path)
@@ -283,7 +284,7 @@ def test_server_killed_mid_run_and_restarted_every_step_logged_once(world, tmp_p
         ["step-00000004.json", "step-00000006.json"]
     server.start()
     job.release(1)
-    rc, took = job.wait(timeout=180)
+    rc, took = job.wait(timeout=600)
     assert rc == 0, job.output()
     err = job.err.read_text()
     assert len(_warnings(job)) == 1 and "answers again" in err and "Traceback" not in err, job.output()
@@ -306,14 +307,14 @@ def test_server_away_until_the_end_then_resume_sends_the_spool(world, tmp_path):
     kids = a.children()
     server.kill()
     a.release(0)
-    rc, took = a.wait(timeout=180)
+    rc, took = a.wait(timeout=600)
     assert rc == 0, a.output()
     assert len(_warnings(a)) == 1 and "Traceback" not in a.err.read_text(), a.output()
     assert "wait in" in a.err.read_text() and "--resume auto sends them" in a.err.read_text(), a.output()
     assert_gone(kids, timeout=5)
     server.start()
     b = Job(world, tmp_path, "r", server.uri, "--train.max_steps", "10", name="b")
-    assert b.wait(timeout=180)[0] == 0, b.output()
+    assert b.wait(timeout=600)[0] == 0, b.output()
     assert "sent the metrics of 4 checkpoint interval(s)" in b.out.read_text(), b.output()
     [run] = _runs(server.uri, tmp_path)
     assert run.info.status == "FINISHED"
@@ -336,7 +337,7 @@ def test_run_killed_during_an_outage_resumes_with_every_durable_step_sent_once(w
     a.proc.wait(timeout=60)
     server.start()
     b = Job(world, tmp_path, "r", server.uri, "--train.max_steps", "10", name="b")
-    assert b.wait(timeout=180)[0] == 0, b.output()
+    assert b.wait(timeout=600)[0] == 0, b.output()
     out = b.out.read_text()
     assert "resumed from" in out and "step-00000006 at step 6" in out, b.output()
     [run] = _runs(server.uri, tmp_path)

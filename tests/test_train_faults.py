@@ -99,7 +99,7 @@ class Job:
     def output(self) -> str:
         return f"--- stdout\n{self.out.read_text()[-3000:]}\n--- stderr\n{self.err.read_text()[-5000:]}"
 
-    def parked(self, timeout=240) -> int:
+    def parked(self, timeout=600) -> int:  # deadlines against hangs, generous for a loaded machine
         """Wait until the process is parked; returns its PID."""
         t0 = time.monotonic()
         while not self.marker.exists():
@@ -114,7 +114,7 @@ class Job:
     def release(self) -> None:
         Path(str(self.marker) + ".release").write_text("")
 
-    def wait(self, timeout=300) -> int:
+    def wait(self, timeout=600) -> int:
         try:
             return self.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
