@@ -159,11 +159,10 @@ class Tracker:
             fn(*args, **kw)
         except Exception as e:  # noqa: BLE001 - tracking must never stop training
             if not self._down:
-                where = f"; metrics wait in {self.spool_dir}" if self.spool_dir is not None else ""
                 print(f"warning: MLflow tracking store {self.tracking_uri} did not take {what} ({_first_line(e)}): "
-                      f"training goes on{where} and are sent when it answers again or at the next --resume auto; "
-                      f"text and artifact uploads are skipped meanwhile (their files are in the run folder)",
-                      file=sys.stderr, flush=True)
+                      f"training goes on; metrics wait in {self.spool_dir or 'the run folder'} and are sent when it "
+                      f"answers again or at the next --resume auto; text and artifact uploads are skipped meanwhile "
+                      f"(their files are in the run folder)", file=sys.stderr, flush=True)
             self._down = True
             self._retry_at = time.monotonic() + RETRY_S
             return False
