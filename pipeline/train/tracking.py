@@ -9,9 +9,10 @@
   a resumed checkpoint names) is broadcast so every rank holds it.
 * Metrics are logged in ``log_batch`` calls; callers reduce across ranks first
   (accelerate's own tracker would log rank 0's values only).
-* One value per step: ``log_metrics`` holds metrics until ``flush``, which the
-  trainer calls when a checkpoint has made their steps durable (and when the run
-  ends).  A run killed between checkpoints (kill -9, a lost node) resumes from
+* One value per step: ``log_metrics`` holds metrics until the checkpoint that
+  makes their steps durable spools them (``spool``, below), and the spool is sent
+  right after it (``send_spool``; a failed run's last metrics: ``flush`` at its
+  end).  A run killed between checkpoints (kill -9, a lost node) resumes from
   the last checkpoint and logs the replayed steps for the first time, so the
   store (and the MLflow UI's charts) hold each step once.  Only a run that goes
   back behind what it already logged (a resume after a failure or Ctrl-C, or an
