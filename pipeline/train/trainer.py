@@ -60,7 +60,7 @@ from pipeline.loader import STAT_KEYS, LoaderConfig, batch_to_device, build_load
 from pipeline import storage
 from pipeline.schema import CAMERA_RINGS
 from pipeline.fileio import write_atomic
-from pipeline.train.checkpoint import CheckpointManager
+from pipeline.train.checkpoint import CheckpointManager, CheckpointSpaceError
 from pipeline.train.config import ConfigError, TrainConfig, check_weight_files, flatten, to_yaml
 from pipeline.train.errors import DataError, UserError
 from pipeline.train.evaluate import EvalSpec, PartialEvaluationError, check_complete, evaluate, publish
@@ -607,6 +607,13 @@ class Training:
         if final_eval is not None:  # after the save: a partial final evaluation fails the run, loses nothing
             check_complete(final_eval, self.cfg.eval.allow_partial)
 
+    def close_loaders(self) -> None:
+        """End every DataLoader worker of this run now (the loop's iterator may still be held by a
+        traceback).  Called on every way out of ``_train``."""
+        for loader in (self.train_loader, self.val_loader):
+            if loader is not None:
+                loader.close()
+
     def _due(self, every: int, step: int) -> bool:
         return bool(every) and step % every == 0 and step < self.stop_step
 
@@ -800,14 +807,15 @@ class Training:
         return res
 
     def _save(self, step: int) -> None:
-        """Checkpoint ``step`` (collective), then send MLflow the metrics it made durable."""
+        """Checkpoint ``step`` (collective); the metrics it makes durable are spooled in the run folder
+        just before it is published, then the spool is sent to MLflow (tracking.py: outages)."""
         train_state = self.state.to_dict()
         train_state["seed"] = self.cfg.train.seed
         train_state["steps_per_epoch"] = self.steps_per_epoch
         train_state["loss_balance"] = self.loss_fn.state_dict()  # running magnitudes (loss.balance_momentum)
-        path = self.ckpt.save(step, train_state, self.config_yaml)
+        path = self.ckpt.save(step, train_state, self.config_yaml, before_publish=lambda: self.tracker.spool(step))
         self.last_saved = step
-        self.tracker.flush()
+        self.tracker.send_spool()
         if self.main:
             self.console.line(f"checkpoint {path}")
 
@@ -875,6 +883,9 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
         return train, val
 
     train_loader, val_loader = _agreed(acc, check_data)
+    cleanup.callback(train_loader.close)  # a failure before the loop: no worker outlives run()
+    if val_loader is not None:
+        cleanup.callback(val_loader.close)
     accum = cfg.train.grad_accum_steps
     batches = torch.tensor([len(train_loader), -len(train_loader)], device=acc.device)
     if world > 1:
@@ -898,11 +909,13 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
                       artifact_root=local_artifact_root(uri))
 
     def decide() -> RunPlan:
+        tracker.check_reachable()  # a tracking server that does not answer: refused before anything is written
         plan, lock = plan_run(runs_dir=cfg.runs_dir, job=cfg.job,
                               run=cfg.run or datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S"),
                               resume=cfg.checkpoint.resume, fork=cfg.checkpoint.fork, world_size=world,
                               tracking_uri=tracking_uri, default_store=default_store)
         cleanup.callback(lock.release)  # held until run() returns; the OS releases it if the process dies
+        tracker.attach(plan.run_dir)
         if plan.mlflow_run_id:
             tracker.check_resumable(plan.mlflow_run_id)
         return plan
@@ -966,6 +979,16 @@ def _open_run(t: Training) -> None:
         write_atomic(t.run_dir / "config.yaml", t.config_yaml)
     if tracker.is_logger:
         step = t.state.step
+        # the spool of an earlier launch: steps after this checkpoint are trained (and logged) again, the rest is sent
+        dropped = tracker.drop_spool_after(step)
+        if dropped:
+            print(f"note: spooled metrics up to step {dropped[-1]} dropped: "
+                  + ("they belong to the MLflow run this folder was forked from" if plan.forked_from is not None
+                     else f"steps after {step} had no durable checkpoint, they are trained and logged again"),
+                  flush=True)
+        spooled = len(tracker.spool_files())
+        if spooled and tracker.send_spool(force=True):
+            print(f"sent the metrics of {spooled} checkpoint interval(s) that waited in {tracker.spool_dir}", flush=True)
         if plan.mlflow_run_id is not None:  # an existing MLflow run continues: a resume, or a restart at 0
             logged = tracker.record_resume(step, str(t.resume_from) if t.resume_from else None)
             if logged is not None:
@@ -1002,6 +1025,7 @@ def _train(t: Training) -> TrainResult:
         raise
     finally:
         t.console.close()
+        t.close_loaders()  # first: whatever failed, no worker outlives this call (issue 20)
         t.tracker.end(status)
         t.result.status = status
     r, st = t.result, t.state
@@ -1078,7 +1102,7 @@ def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
         if say:
             print(f"error: {e}", file=sys.stderr)
         return 2
-    except NonFiniteError as e:
+    except (NonFiniteError, CheckpointSpaceError) as e:
         if say:
             print(f"error: {e}", file=sys.stderr)
         return 1
