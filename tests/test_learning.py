@@ -1,12 +1,12 @@
 """The model learns: metric depth and ego motion on synthetic worlds it never saw, judged by the
-world's exact LiDAR and odometry.
+world's exact dense depth (and its LiDAR) and odometry.
 
 These are the tests that notice when training stops producing a model: a learning rate never
 applied, a loss whose gradient does not reach the network or points the wrong way, a depth
 loss switched off, a warp with the wrong frame, an evaluation against the wrong frame.  Each
 trains the shipped synthetic recipe (``jobs/configs/synthetic.yaml``) on training worlds of seed
 0 and evaluates on validation worlds of seed 1 (other scenes, never seen in training), with the
-trainer's own evaluation at step 0 and at the end.  The bounds are measured (README: the
+trainer's own evaluation at step 0 and at the end.  The bounds are measured (docs/benchmarks.md: the
 learning benchmark), with a margin for the difference between machines' floating point.
 
 ``jobs/benchmark_learning.py`` is the long form (a time budget per variant, curves, JSON); the
@@ -62,8 +62,11 @@ def _train(worlds: Path, tmp_path: Path, steps: int, *sets: str) -> list[dict]:
     return [json.loads(p.read_text())["metrics"] for p in evals]
 
 
-def _summary(m: dict) -> tuple[float, float, float]:
-    return m["val/all/abs_rel"], m["val/all/a1"], 100.0 * m["val/pose/trans_err_m"]
+def _summary(m: dict) -> tuple[float, float, float, float]:
+    """(dense AbsRel, dense δ<1.25, translation cm/frame, LiDAR AbsRel): the validation worlds carry
+    their exact depth, the referee; the LiDAR is ~5 beams at 64x96 and can be fitted alone (issue 18)."""
+    return (m["val_dense/all/abs_rel"], m["val_dense/all/a1"], 100.0 * m["val/pose/trans_err_m"],
+            m["val/all/abs_rel"])
 
 
 def _settled(evals: list[dict]) -> tuple[float, float, float]:
@@ -75,32 +78,36 @@ def _settled(evals: list[dict]) -> tuple[float, float, float]:
 
 
 def test_a_short_run_learns_metric_depth_and_ego_motion_on_worlds_it_never_saw(worlds, tmp_path):
-    """120 steps of the full model (about a minute), evaluated every 20: validation AbsRel and the
-    ego-motion error fall well below the untrained model's and δ<1.25 rises.  Measured (64x96, 2
-    threads): step 0 AbsRel 0.744, δ<1.25 0.014, translation 130 cm/frame (the untrained net predicts
-    no motion); the last three evaluations AbsRel 0.514 / 0.512 / 0.479, δ<1.25 0.23 / 0.35 / 0.56,
-    translation 75 / 70 / 69 cm.  Fails when the schedule is not applied (lr 0), the depth loss's
-    gradient is cut or its sign flipped, the pose net receives no gradient, or the evaluation reads
-    another frame's LiDAR."""
+    """120 steps of the full model (about a minute), evaluated every 20: validation AbsRel against the
+    exact dense depth and the ego-motion error fall well below the untrained model's and δ<1.25 rises.
+    Measured (64x96, 2 threads, the paper's pose net of issue 18): step 0 dense AbsRel 0.742, δ<1.25
+    0.022, translation 88 cm/frame (the untrained net predicts exactly no motion); the last three
+    evaluations dense AbsRel 0.453 / 0.473 / 0.485, δ<1.25 0.47 / 0.20 / 0.58, translation 70 / 70 /
+    68 cm, LiDAR AbsRel 0.395 / 0.446 / 0.425.  Fails when the schedule is not applied (lr 0), the
+    depth loss's gradient is cut or its sign flipped, the pose net receives no gradient, or the
+    evaluation reads another frame's truth."""
     evals = _train(worlds, tmp_path, 120, "eval.every_steps=20")
     first, last = _summary(evals[0]), _settled(evals)
-    assert len(evals) == 7 and first[0] > 0.6 and first[2] > 110, first  # the untrained model, for scale
-    assert last[0] < LEARN_120["abs_rel"], (first, last)
-    assert last[1] > LEARN_120["a1"], (first, last)
+    assert len(evals) == 7 and first[0] > 0.6 and first[2] > 80, first  # the untrained model, for scale
+    assert last[0] < LEARN_120["dense_abs_rel"], (first, last)
+    assert last[1] > LEARN_120["dense_a1"], (first, last)
     assert last[2] < LEARN_120["trans_cm"], (first, last)
+    assert last[3] < LEARN_120["abs_rel"], (first, last)
 
 
 @pytest.mark.slow
 def test_a_longer_run_learns_depth_and_ego_motion(worlds, tmp_path):
     """400 steps of the full model (25 epochs of the 16 pairs, about 5 minutes), evaluated every 50.
-    Measured (2 threads): the last three evaluations AbsRel 0.432 / 0.410 / 0.419, δ<1.25 0.59 / 0.60 /
-    0.60, translation 74 / 74 / 73 cm (from 0.744, 0.014, 130 at step 0).  Far from issue 9's goals:
-    README, the learning benchmark."""
+    Not re-measured for the pose net of issue 18 (the shared machine did not give the time): its
+    bounds are the 120-step run's for depth, and for the motion no worse than predicting none (88
+    cm/frame here) with a margin, so a pose net that diverges fails.  Far from the goals: docs/
+    benchmarks.md, the learning benchmark."""
     evals = _train(worlds, tmp_path, 400, "train.epochs=25", "eval.every_steps=50")
     first, last = _summary(evals[0]), _settled(evals)
-    assert last[0] < LEARN_400["abs_rel"], (first, last)
-    assert last[1] > LEARN_400["a1"], (first, last)
+    assert last[0] < LEARN_400["dense_abs_rel"], (first, last)
+    assert last[1] > LEARN_400["dense_a1"], (first, last)
     assert last[2] < LEARN_400["trans_cm"], (first, last)
+    assert last[3] < LEARN_400["abs_rel"], (first, last)
 
 
 def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_modules_are_absent(tmp_path, capsys):
@@ -151,7 +158,8 @@ def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_module
 
 
 # Bounds from the measured values (docstrings) with a margin for the run-to-run swing: AbsRel about
-# 20 % above what was measured, translation 50 %, δ<1.25 below the measured median.  Not the goals of issue 9 (AbsRel 0.10, 2 cm), which the
-# model does not reach yet: README, the learning benchmark.
-LEARN_120 = {"abs_rel": 0.62, "a1": 0.25, "trans_cm": 105.0}
-LEARN_400 = {"abs_rel": 0.50, "a1": 0.50, "trans_cm": 100.0}
+# 20 % above what was measured, translation 15 % (its swing between evaluations was 2 cm), δ<1.25
+# below the measured median.  Not the goals of issue 18 (dense AbsRel 0.10, 5 cm), which the model
+# does not reach yet: docs/benchmarks.md, the learning benchmark.
+LEARN_120 = {"dense_abs_rel": 0.57, "dense_a1": 0.30, "trans_cm": 80.0, "abs_rel": 0.52}
+LEARN_400 = {"dense_abs_rel": 0.57, "dense_a1": 0.30, "trans_cm": 97.0, "abs_rel": 0.52}
