@@ -37,27 +37,6 @@ def shard_command(split: str, path: Path) -> str:
             f"   (or: python jobs/train_synthetic.py --demo)")
 
 
-def print_next_steps(cfg) -> None:
-    """The commands to look at the finished demo run, as paths that run without an active venv, and
-    the run's page in the MLflow UI; tags the experiment as model training for the UI."""
-    from mlflow import MlflowClient
-
-    from pipeline.train.commands import finish_commands, mark_training_experiment
-    from pipeline.train.run_folder import read_record
-
-    record = read_record(Path(cfg.runs_dir) / cfg.job / cfg.run) or {}
-    uri, run_id = record.get("tracking_uri"), record.get("mlflow_run_id")
-    if not (uri and run_id):
-        return
-    client = MlflowClient(tracking_uri=uri)
-    experiment_id = client.get_run(run_id).info.experiment_id
-    mark_training_experiment(client, experiment_id)
-    print("\nthe demo's run, with commands that run as printed (no need to activate the venv):")
-    for what, command in finish_commands(tracking_uri=uri, experiment=cfg.experiment, experiment_id=experiment_id,
-                                         run_id=run_id, job=cfg.job, repo_root=REPO_ROOT):
-        print(f"{what}:\n  {command}")
-
-
 def demo(recipe: str, overrides: list[str]) -> int:
     import importlib.util
 
@@ -88,10 +67,7 @@ def demo(recipe: str, overrides: list[str]) -> int:
                                 "--width", str(DEMO_SIZE[1]), "--samples-per-shard", "4", "--no-progress"])
         if rc != 0:
             return rc
-    rc = job_main(["--config", recipe, *over], recipe=Path(recipe), shard_command=shard_command)
-    if rc == 0:
-        print_next_steps(cfg)
-    return rc
+    return job_main(["--config", recipe, *over], recipe=Path(recipe), shard_command=shard_command)
 
 
 if __name__ == "__main__":

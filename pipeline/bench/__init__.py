@@ -3,7 +3,11 @@
 * ``pipeline.bench.model``: time and peak memory of the network's training step and inference,
   each measurement in its own process (``jobs/benchmark_model.py``);
 * ``pipeline.bench.data``: member decode costs, the loader against its limits, the shard builder
-  (``jobs/benchmark_data.py``).
+  (``jobs/benchmark_data.py``);
+* ``pipeline.bench.learning``: the learning benchmark, variants of the synthetic recipe trained for
+  equal minutes and judged on held-out worlds' exact dense depth (``jobs/benchmark_learning.py``);
+* ``pipeline.bench.pose_alone``: the pose net alone with the exact depth (photometric or supervised);
+* ``pipeline.bench.balance``: the loss balance's multipliers step by step, per ``balance_momentum``.
 
 Child processes end with their parent, however it ends: each child asks the kernel for SIGKILL when
 its parent dies (``die_with_parent``: Linux ``PR_SET_PDEATHSIG``, then a check that the parent did

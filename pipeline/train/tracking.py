@@ -230,12 +230,16 @@ class Tracker:
             client.update_run(resume_run_id, status="RUNNING")
             self.run_id = resume_run_id
         else:
+            from pipeline.train.commands import mark_training_experiment
+
             exp = client.get_experiment_by_name(self.experiment)
             if exp is None:
                 loc = self.artifact_root.resolve().as_uri() if self.artifact_root is not None else None
                 exp_id = client.create_experiment(self.experiment, artifact_location=loc)
             else:
                 exp_id = exp.experiment_id
+            # MLflow's UI opens an experiment without a kind in its GenAI view: mark it as model training
+            mark_training_experiment(client, exp_id)
             self.run_id = client.create_run(exp_id, run_name=run_name, tags=tags or {}).info.run_id
         self._active = True
 

@@ -1125,12 +1125,28 @@ def job_main(argv: list[str], *, recipe: Path, shard_command, demo=None) -> int:
     if result.mlflow_run_id and result.tracking_uri and say:
         print(f"done: {result.step} steps, run folder {result.run_dir}, MLflow run {result.mlflow_run_id} "
               f"in {result.tracking_uri}")
-        if result.tracking_uri.startswith("sqlite:///"):
-            print(f"open the MLflow UI with:\n  mlflow ui --backend-store-uri {result.tracking_uri}")
-        print("compare this run with the others (the paper's tables beside ours, curves):\n"
-              f"  python jobs/compare_runs.py --experiment {cfg.experiment} --tracking-uri {result.tracking_uri} "
-              f"--out reports/{cfg.job} --overwrite")
+        _print_finish_commands(cfg, result)
     return 0
+
+
+def _print_finish_commands(cfg: TrainConfig, result: TrainResult) -> None:
+    """The commands to look at a finished run, as paths that run without an active venv, and the run's page
+    in the MLflow UI (``pipeline/train/commands.py``)."""
+    from mlflow import MlflowClient
+
+    from pipeline.train.commands import finish_commands
+
+    try:
+        experiment_id = MlflowClient(tracking_uri=result.tracking_uri).get_run(result.mlflow_run_id).info.experiment_id
+    except Exception as e:  # the store went away at the very end: the run is done, only the hint is lost
+        print(f"(MLflow did not answer for the run's experiment: {type(e).__name__}; see docs/evaluation.md for "
+              f"jobs/compare_runs.py)")
+        return
+    print("\nthis run, with commands that run as printed (no need to activate the venv):")
+    for what, command in finish_commands(tracking_uri=result.tracking_uri, experiment=cfg.experiment,
+                                         experiment_id=experiment_id, run_id=result.mlflow_run_id, job=cfg.job,
+                                         repo_root=Path(__file__).resolve().parents[2]):
+        print(f"{what}:\n  {command}")
 
 
 def is_main_process_env() -> bool:
