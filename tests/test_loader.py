@@ -641,7 +641,7 @@ def test_shards_of_an_older_schema_are_refused_with_the_rebuild_command(tmp_path
         L.build_loader(L.LoaderConfig(str(tmp_path), num_workers=0))
     assert str(tmp_path / "manifest.json") in str(e.value) and "schema_version 1" in str(e.value)
     assert (f"python jobs/build_shards.py synthetic --out {tmp_path} --scenes 1 --frames-per-scene 2 --height 32 "
-            f"--width 64 --seed 2 --split train --lidar-beams 4 --lidar-azimuth-steps 82 --samples-per-shard 1 "
+            f"--width 64 --seed 2 --split train --lidar-beams 4 --lidar-azimuth-steps 82 --no-dense-depth --samples-per-shard 1 "
             f"--replace-older-schema") in str(e.value)
 
 

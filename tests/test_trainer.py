@@ -8,6 +8,7 @@ import shutil
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 import torch
 
@@ -127,10 +128,17 @@ def test_loss_falls_and_mlflow_holds_everything(tmp_path, shards):
     pngs = sorted((local / "vis" / "step-00000006").glob("*.png"))
     assert len(pngs) == 1
     img = cv2.imread(str(pngs[0]))
-    from pipeline.vis import depth_colorbar, error_colorbar
+    from pipeline.schema import CAMERA_RINGS
+    from pipeline.vis import depth_colorbar, depth_mosaic, error_colorbar
 
     bars = depth_colorbar(6 * W, 0.1, 80.0).shape[0] + error_colorbar(6 * W, 5.0).shape[0]
-    assert img.shape == (3 * H + bars, 6 * W, 3)  # images, depth, error rows; a colour bar under depth and error
+    # images, depth, error rows, a colour bar under depth and error, and the camera names above and the
+    # row names left (the labels' size: a mosaic of blank inputs with the same names)
+    blank = depth_mosaic(np.zeros((6, 3, H, W)), np.ones((6, H, W)), np.ones((6, H, W)), d_min=0.1, d_max=80.0,
+                         cameras=list(CAMERA_RINGS["synthetic"]))
+    header, margin = blank.shape[0] - (3 * H + bars), blank.shape[1] - 6 * W
+    assert header > 0 and margin > 0
+    assert img.shape == (3 * H + bars + header, 6 * W + margin, 3)
     assert load_config(local / "config.yaml") == cfg
     assert "CAM_FRONT" in (local / "eval" / "step-00000006.txt").read_text()
 
