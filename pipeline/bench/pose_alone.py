@@ -17,7 +17,6 @@ predictors a learner must beat: always the training pairs' mean motion, and no m
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import dataclass, field
