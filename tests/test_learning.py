@@ -97,11 +97,11 @@ def test_a_short_run_learns_metric_depth_and_ego_motion_on_worlds_it_never_saw(w
 
 @pytest.mark.slow
 def test_a_longer_run_learns_depth_and_ego_motion(worlds, tmp_path):
-    """400 steps of the full model (25 epochs of the 16 pairs, about 5 minutes), evaluated every 50.
-    Not re-measured for the pose net of issue 18 (the shared machine did not give the time): its
-    bounds are the 120-step run's for depth, and for the motion no worse than predicting none (88
-    cm/frame here) with a margin, so a pose net that diverges fails.  Far from the goals: docs/
-    benchmarks.md, the learning benchmark."""
+    """400 steps of the full model (25 epochs of the 16 pairs, about 8 minutes), evaluated every 50.
+    Measured (2 threads, the pose net of issue 18): the last three evaluations dense AbsRel 0.523 /
+    0.388 / 0.394, δ<1.25 0.55 / 0.63 / 0.63, translation 72 / 70 / 71 cm, LiDAR AbsRel 0.469 / 0.339
+    / 0.345 (from 0.742, 0.022, 88, 0.744 at step 0).  Far from the goals: docs/benchmarks.md, the
+    learning benchmark."""
     evals = _train(worlds, tmp_path, 400, "train.epochs=25", "eval.every_steps=50")
     first, last = _summary(evals[0]), _settled(evals)
     assert last[0] < LEARN_400["dense_abs_rel"], (first, last)
@@ -162,4 +162,4 @@ def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_module
 # below the measured median.  Not the goals of issue 18 (dense AbsRel 0.10, 5 cm), which the model
 # does not reach yet: docs/benchmarks.md, the learning benchmark.
 LEARN_120 = {"dense_abs_rel": 0.57, "dense_a1": 0.30, "trans_cm": 80.0, "abs_rel": 0.52}
-LEARN_400 = {"dense_abs_rel": 0.57, "dense_a1": 0.30, "trans_cm": 97.0, "abs_rel": 0.52}
+LEARN_400 = {"dense_abs_rel": 0.47, "dense_a1": 0.50, "trans_cm": 82.0, "abs_rel": 0.42}
