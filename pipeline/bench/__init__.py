@@ -18,34 +18,15 @@ from __future__ import annotations
 
 import os
 import signal
-import sys
-import threading
-import time
+
+from pipeline.writer import _die_with_parent
 
 #: process groups (one per measuring child, started with start_new_session=True) to kill on exit
 LIVE_GROUPS: set[int] = set()
 
 
-def die_with_parent(parent_pid: int) -> None:
-    """Make the calling (child) process end when ``parent_pid`` does, kill -9 of the parent included.
-
-    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, then exit at once if the parent died before that took
-    effect (the child was re-parented).  Elsewhere: a watchdog thread polling the parent PID."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        PR_SET_PDEATHSIG = 1
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
-        if os.getppid() != parent_pid:
-            os._exit(1)
-        return
-
-    def watch():  # pragma: no cover - not Linux
-        while os.getppid() == parent_pid:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True, name="die-with-parent").start()
+#: the one implementation, shared with the shard builder's and the loader's workers
+die_with_parent = _die_with_parent
 
 
 def kill_live_groups() -> None:

@@ -177,20 +177,16 @@ class EvalResult:
         "val/pose/trans_err_m", "val/pose/samples", "val/samples", "val/expected_samples",
         "val/max_depth_m", ...}`` (``val_partial...`` when not complete)."""
         out: dict[str, float] = {}
-        for i, c in enumerate(self.caps):
-            p = self.prefix(i)
+        sections = [(self.prefix(i), c) for i, c in enumerate(self.caps)]
+        sections += [(self.dense_prefix(i), c) for i, c in enumerate(self.dense)]
+        for p, c in sections:
             for cam, vals in c.depth.items():
                 for k in DEPTH_METRICS:
                     out[f"{p}/{cam}/{k}"] = float(vals[k])
                 out[f"{p}/{cam}/images"] = float(vals["count"])
+        for i in range(len(self.caps)):
             if self.cap_value(i) is not None:
-                out[f"{p}/max_depth_m"] = float(self.cap_value(i))
-        for i, c in enumerate(self.dense):
-            p = self.dense_prefix(i)
-            for cam, vals in c.depth.items():
-                for k in DEPTH_METRICS:
-                    out[f"{p}/{cam}/{k}"] = float(vals[k])
-                out[f"{p}/{cam}/images"] = float(vals["count"])
+                out[f"{self.prefix(i)}/max_depth_m"] = float(self.cap_value(i))
         p0 = self.prefix(0)
         for k in POSE_METRICS:
             out[f"{p0}/pose/{k}"] = float(self.pose[k])
