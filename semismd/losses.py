@@ -323,7 +323,8 @@ def reprojection_loss(tgt_image: torch.Tensor, src_image: torch.Tensor, depth_pr
             throughout, the intrinsics scaled (:func:`scale_intrinsics`), and the images compared
             there, so the coarse levels see motions of f times more pixels (coarse to fine).
     Returns:
-        (scalar fp32, list per prediction of {"warped" [M,3,h,w], "valid" [M,1,h,w]}) where
+        (scalar fp32, list per prediction of {"warped" [M,3,h,w], "valid" [M,1,h,w], "usable"
+        [M,1,h,w] the target's usable pixels at that size}) where
         valid = in view, in front, usable in the target and landing on usable source pixels.  The
         loss is the mean over the target's usable pixels of the photometric error of the warped
         source where valid, and elsewhere of the unwarped source (a constant, no gradient), so no
@@ -367,7 +368,7 @@ def reprojection_loss(tgt_image: torch.Tensor, src_image: torch.Tensor, depth_pr
             per_pixel = torch.where(valid > 0.5, photometric_error(tgt, warped, l1_weight), unexplained)
             err, _ = _masked_mean(per_pixel, tmask)
             total = total + err
-            per_scale.append({"warped": warped, "valid": valid})
+            per_scale.append({"warped": warped, "valid": valid, "usable": tmask})
         return total, per_scale
 
 
@@ -382,16 +383,10 @@ def _check_frozen(sam_encoder) -> None:
         raise ValueError("semantic_loss: sam_encoder has trainable parameters; the SAM encoder must be frozen")
 
 
-def _weighted_feature_l1(f_a: torch.Tensor, f_b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """sum_cells w · mean_channels |f_a - f_b| / sum_cells w, fp32; zero (with a graph) when sum w = 0."""
-    with _no_autocast(f_b.device):
-        d = (_fp32(f_a) - _fp32(f_b)).abs().mean(1, keepdim=True)
-        return (d * w).sum() / w.sum().clamp_min(1e-6)
-
-
 def semantic_loss(f_tgt: torch.Tensor | None, warped_src: torch.Tensor, valid: torch.Tensor,
                   sam_encoder: Callable[[torch.Tensor], torch.Tensor],
-                  tgt_image: torch.Tensor) -> torch.Tensor:
+                  tgt_image: torch.Tensor, *, f_src: torch.Tensor,
+                  usable: torch.Tensor | None = None) -> torch.Tensor:
     """L1 between frozen SAM features of the target and of the warped source (paper's L_seg).
 
     Args:
@@ -402,16 +397,24 @@ def semantic_loss(f_tgt: torch.Tensor | None, warped_src: torch.Tensor, valid: t
         sam_encoder: images [M,3,h,w] -> [M,C,g,g] in SAM's padded-square layout
             (``model.sam_features``); frozen (no trainable parameters).
         tgt_image: [M,3,H,W] the target, in [0, 1].
+        f_src: [M,C,g,g] frozen SAM features of the UNWARPED source image (``outputs["sam"]``'s
+            second frame): the comparison for the target's cells that have no correspondence.
+        usable: [M,1,h,w] the target's usable pixels (not sky, not ego body); None = all.
     Returns:
-        scalar fp32: the mean over channels of |f_tgt - f_src|, averaged over the SAM cells
-        weighted by the fraction of each cell that is valid (:func:`semismd.model.sam.sam_cell_fraction`),
-        where f_src = SAM(warped source with its invalid pixels replaced by the target's).
+        scalar fp32: over the SAM cells weighted by their usable fraction
+        (:func:`semismd.model.sam.sam_cell_fraction`), the mean over channels of
+        |f_tgt - f_warp| for the cell's valid fraction and of |f_tgt - f_src| (a constant, no
+        gradient) for its usable-but-not-valid fraction, where f_warp = SAM(warped source with
+        its invalid pixels replaced by the target's).
 
-    Where the warp is not valid the two images are the same by construction (the target's
-    pixels), so their features agree there up to context and those cells carry no weight; the
-    target is the unmasked image the adapter saw, so its features are computed once per step.
-    The warped source's features are computed with a graph: the gradient reaches the warp
-    (depth, pose) through the encoder's activations but never updates the encoder.
+    Where the warp is not valid the two images fed to the encoder are the same by construction
+    (the target's pixels), so their features agree there up to context; those pixels count with
+    the unwarped comparison instead, as in :func:`reprojection_loss`, so no motion can lower the
+    loss by taking pixels out of view (before issue 18 they carried no weight, and a motion that
+    emptied the view scored 0, the minimum: measured in the loss-balance run, the term fell to
+    ~1e-12).  The target is the unmasked image the adapter saw, so its features are computed
+    once per step.  The warped source's features are computed with a graph: the gradient reaches
+    the warp (depth, pose) through the encoder's activations but never updates the encoder.
     (Before issue 14 both images were multiplied by the mask and the encoder ran on both, and
     the mean ran over all g x g cells, padding included; tests/test_losses.py compares the two.)
     """
@@ -419,21 +422,38 @@ def semantic_loss(f_tgt: torch.Tensor | None, warped_src: torch.Tensor, valid: t
 
     _check_frozen(sam_encoder)
     m = (valid.detach() > 0.5).to(warped_src.dtype)
-    tgt = reduce_to(_fp32(tgt_image), tuple(warped_src.shape[-2:]), "area").to(warped_src.dtype)
+    size = tuple(warped_src.shape[-2:])
+    u = m.new_ones(m.shape) if usable is None else (usable.detach() > 0.5).to(m.dtype)
+    m = m * u
+    tgt = reduce_to(_fp32(tgt_image), size, "area").to(warped_src.dtype)
     src = warped_src * m + tgt.detach() * (1.0 - m)
     if f_tgt is None:
         with torch.no_grad():
             f_tgt = sam_encoder(_fp32(tgt_image))
-    f_src = sam_encoder(src)
-    if f_tgt.shape != f_src.shape or f_src.shape[-1] != f_src.shape[-2]:
-        raise ValueError(f"semantic_loss: target features {tuple(f_tgt.shape)} vs warped-source features "
-                         f"{tuple(f_src.shape)} (both [M,C,g,g])")
-    w = sam_cell_fraction(m, f_src.shape[-1])
-    return _weighted_feature_l1(f_tgt.detach(), f_src, w)
+    f_warp = sam_encoder(src)
+    if not (f_tgt.shape == f_warp.shape == f_src.shape) or f_warp.shape[-1] != f_warp.shape[-2]:
+        raise ValueError(f"semantic_loss: target features {tuple(f_tgt.shape)}, warped-source features "
+                         f"{tuple(f_warp.shape)} and source features {tuple(f_src.shape)} must all be [M,C,g,g]")
+    g = f_warp.shape[-1]
+    return _explained_feature_l1(f_tgt.detach(), f_warp, f_src.detach(), sam_cell_fraction(m, g),
+                                 sam_cell_fraction(u, g))
+
+
+def _explained_feature_l1(f_tgt: torch.Tensor, f_warp: torch.Tensor, f_src: torch.Tensor,
+                          w_valid: torch.Tensor, w_usable: torch.Tensor) -> torch.Tensor:
+    """sum_cells (w_valid · |f_tgt - f_warp| + (w_usable - w_valid) · |f_tgt - f_src|) / sum w_usable
+    (channel means, fp32): cells without a correspondence count with the unwarped comparison."""
+    with _no_autocast(f_warp.device):
+        d_warp = (_fp32(f_tgt) - _fp32(f_warp)).abs().mean(1, keepdim=True)
+        with torch.no_grad():
+            d_src = (_fp32(f_tgt) - _fp32(f_src)).abs().mean(1, keepdim=True)
+        rest = (w_usable - w_valid).clamp_min(0.0)
+        return (d_warp * w_valid + d_src * rest).sum() / w_usable.sum().clamp_min(1e-6)
 
 
 def semantic_feature_loss(f_tgt: torch.Tensor, f_src: torch.Tensor, tgt_depth: torch.Tensor, K_tgt: torch.Tensor,
-                          K_src: torch.Tensor, T_src_tgt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+                          K_src: torch.Tensor, T_src_tgt: torch.Tensor, valid: torch.Tensor,
+                          usable: torch.Tensor | None = None) -> torch.Tensor:
     """OPTION (changes the method): L1 between the target's SAM features and the source's SAM
     features warped into the target on the SAM grid; no SAM run, no backward through it.
 
@@ -442,13 +462,16 @@ def semantic_feature_loss(f_tgt: torch.Tensor, f_src: torch.Tensor, tgt_depth: t
             forward's ``outputs["sam"]``), content cells top-left.
         tgt_depth: [M,1,H,W] target depth, metres; K_tgt, K_src [M,3,3] at (H, W);
         T_src_tgt [M,4,4] target camera -> source camera; valid [M,1,H,W] (detached) the pixels
-            where the image warp is meaningful.
+            where the image warp is meaningful; usable [M,1,H,W] the target's usable pixels
+            (None = all).
     Returns:
         scalar fp32.  Each content cell of the target is warped with its mean inverse depth
         (:func:`semismd.model.sam.sam_cell_pool`) and the intrinsics of the grid
         (:func:`semismd.model.sam.sam_cell_intrinsics`); the source features are sampled there
-        bilinearly; cells are weighted by their valid fraction and by landing inside the
-        source grid.  The gradient reaches depth and pose through the sampling positions.
+        bilinearly.  Over the cells weighted by their usable fraction, a cell's valid fraction
+        that lands inside the source grid compares with the sampled features and the rest with
+        the unwarped source's cell (a constant), as in :func:`semantic_loss`.  The gradient
+        reaches depth and pose through the sampling positions.
     """
     from semismd.model.sam import sam_cell_fraction, sam_cell_intrinsics, sam_cell_pool, sam_content_grid
 
@@ -466,8 +489,10 @@ def semantic_feature_loss(f_tgt: torch.Tensor, f_src: torch.Tensor, tgt_depth: t
         Ks = sam_cell_intrinsics(_fp32(K_src), H, W, g)
         src_c = _fp32(f_src.detach())[..., :hg, :wg]
         warped, in_view = inverse_warp(src_c, depth_c, Kt, Ks, _fp32(T_src_tgt))
-        w = sam_cell_fraction((valid.detach() > 0.5).float(), g)[..., :hg, :wg] * in_view
-        return _weighted_feature_l1(f_tgt.detach()[..., :hg, :wg], warped, w)
+        u = torch.ones_like(inv) if usable is None else (usable.detach() > 0.5).float()
+        w_valid = sam_cell_fraction((valid.detach() > 0.5).float() * u, g)[..., :hg, :wg] * in_view
+        w_usable = sam_cell_fraction(u, g)[..., :hg, :wg]
+        return _explained_feature_l1(f_tgt.detach()[..., :hg, :wg], warped, src_c, w_valid, w_usable)
 
 
 SEMANTIC_SOURCES = ("image", "features")
@@ -774,21 +799,22 @@ class SemiSMDLoss:
                 losses["reprojection"] = rep
             if semantic_now:
                 feats = None if sam_out is None else [sam_out[:, g_].reshape(M, *sam_out.shape[3:]) for g_ in (0, 1)]
+                if feats is None:
+                    with torch.no_grad():
+                        feats = [sam_encoder(_fp32(tgt)), sam_encoder(_fp32(src))]
                 sem = tgt.new_zeros((), dtype=torch.float32)
                 if cfg.semantic_source == "image":
                     for s in range(cfg.semantic_scales):
-                        sem = sem + semantic_loss(None if feats is None else feats[0], per_scale[s]["warped"],
-                                                  per_scale[s]["valid"], sam_encoder, tgt)
+                        sem = sem + semantic_loss(feats[0], per_scale[s]["warped"], per_scale[s]["valid"],
+                                                  sam_encoder, tgt, f_src=feats[1], usable=per_scale[s]["usable"])
                 else:
-                    if feats is None:
-                        with torch.no_grad():
-                            feats = [sam_encoder(_fp32(tgt)), sam_encoder(_fp32(src))]
                     for s in range(cfg.semantic_scales):
                         d = tgt_preds[s] if mode == "pyramid" else _upsample(_fp32(tgt_preds[s]), (H, W))
                         f = H // d.shape[-2]
                         sem = sem + semantic_feature_loss(
                             feats[0], feats[1], d, scale_intrinsics(_fp32(K[:, 0].reshape(M, 3, 3)), f),
-                            scale_intrinsics(_fp32(K[:, 1].reshape(M, 3, 3)), f), T, per_scale[s]["valid"])
+                            scale_intrinsics(_fp32(K[:, 1].reshape(M, 3, 3)), f), T, per_scale[s]["valid"],
+                            usable=per_scale[s]["usable"])
                 losses["semantic"] = sem
 
         weights = cfg.weights()

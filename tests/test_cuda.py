@@ -94,7 +94,7 @@ def test_mobilesam_encoder_and_semantic_loss_do_not_synchronise_with_the_host():
     torch.cuda.set_sync_debug_mode("error")
     try:
         with torch.autocast(DEV, dtype=torch.bfloat16):
-            loss = semantic_loss(f_tgt, warped, valid, enc, tgt)
+            loss = semantic_loss(f_tgt, warped, valid, enc, tgt, f_src=f_tgt.roll(1, 0))
             loss2 = semantic_feature_loss(f_tgt, f_tgt.roll(1, 0), depth, K, K, T, valid)
         (loss + loss2).backward()
     finally:

@@ -418,8 +418,9 @@ _ONLY_SEMANTIC = dict(use_depth=False, use_curvature=False, use_reprojection=Fal
 
 
 def test_semantic_loss_reuses_the_forward_target_features():
-    """With outputs['sam'] the encoder runs once per camera (the warped source), not twice, and
-    gives the value of computing the target's features itself; they must be frame 0's."""
+    """With outputs['sam'] the encoder runs once per camera (the warped source), not three times
+    (target, unwarped source, warped source), and gives the value of computing the frames'
+    features itself; the target's must be frame 0's."""
     from semismd.model.sam import TinySemanticEncoder
 
     batch, dense, _, T_cam = _synthetic_batch(B=1)
@@ -430,7 +431,7 @@ def test_semantic_loss_reuses_the_forward_target_features():
     _, t_reuse = loss_fn(out, batch, reuse)
     fresh = _Counting(enc)
     _, t_fresh = loss_fn({k: v for k, v in out.items() if k != "sam"}, batch, fresh)
-    assert reuse.images == 6 and fresh.images == 12
+    assert reuse.images == 6 and fresh.images == 18
     assert float(t_reuse["semantic"]) > 0
     assert float(t_reuse["semantic"]) == pytest.approx(float(t_fresh["semantic"]), rel=1e-5)
     swapped = dict(out, sam=out["sam"][:, [1, 0]])  # the source frame's features in place of the target's
@@ -442,8 +443,10 @@ def test_semantic_loss_reuses_the_forward_target_features():
 
 def test_semantic_loss_mask_is_applied_to_the_features():
     """The stand-in has no context across cells, so: an invalid region whose warped pixels are
-    wrong does not count (they are replaced by the target's, also inside partly valid cells),
-    and the L1 is a mean over the valid cells only (the left half invalid doubles it)."""
+    wrong does not count through the warp (they are replaced by the target's, also inside partly
+    valid cells) but with the unwarped source's features; with an unwarped source equal to the
+    target it costs nothing, and the L1 is a mean over the usable cells (half of them unusable
+    doubles it)."""
     from semismd.model.sam import TinySemanticEncoder
 
     enc = TinySemanticEncoder()
@@ -457,16 +460,54 @@ def test_semantic_loss_mask_is_applied_to_the_features():
     warped[..., :18, :30] = torch.rand(1, 3, 18, 30, generator=g)  # 1.5 x 2.5 cells of wrong pixels
     bad = valid.clone()
     bad[..., :18, :30] = 0
-    assert float(L.semantic_loss(f_tgt, warped, valid, enc, tgt)) > 0.01
-    assert float(L.semantic_loss(f_tgt, warped, bad, enc, tgt)) == 0.0
-    # wrong pixels in the right half only; the left half (4 of the 8 cell columns) invalid
+    assert float(L.semantic_loss(f_tgt, warped, valid, enc, tgt, f_src=f_tgt)) > 0.01
+    assert float(L.semantic_loss(f_tgt, warped, bad, enc, tgt, f_src=f_tgt)) == 0.0
+    # wrong pixels in the right half only; the left half (4 of the 8 cell columns) unusable
     warped = tgt.clone()
     warped[..., :, 72:] = torch.rand(1, 3, H, 24, generator=g)
     half = valid.clone()
     half[..., :, :48] = 0
-    full_mean = float(L.semantic_loss(f_tgt, warped, valid, enc, tgt))
-    half_mean = float(L.semantic_loss(f_tgt, warped, half, enc, tgt))
+    full_mean = float(L.semantic_loss(f_tgt, warped, valid, enc, tgt, f_src=f_tgt))
+    half_mean = float(L.semantic_loss(f_tgt, warped, half, enc, tgt, f_src=f_tgt, usable=half))
     assert half_mean == pytest.approx(2.0 * full_mean, rel=1e-3)
+
+
+def test_semantic_loss_counts_cells_without_correspondence_with_the_unwarped_source():
+    """Issue 18: a motion that takes every pixel out of view used to score 0 (cells weighted by
+    their valid fraction only), the minimum.  Now an empty view scores the unwarped comparison
+    exactly, computed here on the stand-in's cells by hand (its 16-px cells do not overlap), and a
+    half-empty view the area-weighted mix of the two."""
+    from semismd.model.sam import TinySemanticEncoder, sam_content_grid
+
+    enc = TinySemanticEncoder()
+    g = torch.Generator().manual_seed(1)
+    H, W = 48, 96
+    tgt, src = torch.rand(1, 3, H, W, generator=g), torch.rand(1, 3, H, W, generator=g)
+    warped = torch.rand(1, 3, H, W, generator=g)
+    with torch.no_grad():
+        f_tgt, f_src, f_warp = enc(tgt), enc(src), enc(warped)
+    hg, wg = sam_content_grid(H, W, f_tgt.shape[-1])
+    d_src = (f_tgt - f_src).abs().mean(1)[..., :hg, :wg]  # [1,hg,wg] per-cell unwarped error
+    d_warp = (f_tgt - f_warp).abs().mean(1)[..., :hg, :wg]
+    empty = torch.zeros(1, 1, H, W)
+    got = float(L.semantic_loss(f_tgt, warped, empty, enc, tgt, f_src=f_src))
+    assert got == pytest.approx(float(d_src.mean()), rel=1e-5) and got > 0.05
+    left = torch.zeros(1, 1, H, W)
+    left[..., :48] = 1  # cell columns 0-3 valid
+    got = float(L.semantic_loss(f_tgt, warped, left, enc, tgt, f_src=f_src))
+    # the valid half's cells see the warped pixels there and the target's elsewhere: with no
+    # context between cells, exactly the warped image's features in columns 0-3
+    expect = (d_warp[..., :4].sum() + d_src[..., 4:].sum()) / (hg * wg)
+    assert got == pytest.approx(float(expect), rel=1e-2)  # 0.15 % off: the resize blurs the mask's edge
+    # the same through the feature-space option: sampling at zero motion returns the source's
+    # cells, so an out-of-view motion and the identity both score the unwarped comparison
+    K = torch.tensor([[[48.0, 0, 47.5], [0, 48.0, 23.5], [0, 0, 1]]])
+    depth = torch.full((1, 1, H, W), 10.0)
+    far = torch.eye(4)[None].clone()
+    far[0, 1, 3] = 1e3  # everything out of view
+    ones = torch.ones(1, 1, H, W)
+    out = float(L.semantic_feature_loss(f_tgt, f_src, depth, K, K, far, ones))
+    assert out == pytest.approx(float(d_src.mean()), rel=1e-5)
 
 
 def test_semantic_loss_is_smallest_at_the_true_pose_of_the_synthetic_world():
@@ -483,13 +524,16 @@ def test_semantic_loss_is_smallest_at_the_true_pose_of_the_synthetic_world():
         P = geo.pose_vec_to_mat(torch.tensor([daa]), torch.tensor([dt])) @ T_src_tgt
         Tb = geo.camera_motion_from_ego(P, batch["E"])
         bad = float(loss_fn(dict(out, T_cam=Tb), batch, enc)[1]["semantic"])
-        assert bad > 2.0 * exact, (daa, dt, bad, exact)  # measured 2.7x and 2.3x
-    # taking most pixels out of view is no way out: cells without a valid pixel carry no weight, so a
-    # motion of 50 m (back, or sideways) must still score above the truth (measured 1.5x and 11x)
+        # measured 1.74x and 1.53x (2.7x and 2.3x before issue 18, when the truth's out-of-view border
+        # cells carried no weight; now they count with the unwarped comparison, as in reprojection)
+        assert bad > 1.35 * exact, (daa, dt, bad, exact)
+    # taking most pixels out of view is no way out: cells without a valid pixel count with the
+    # unwarped comparison, so a motion of 50 m (back, or sideways) scores well above the truth
+    # (measured 2.44x and 2.75x; 1.5x and 11x before issue 18, when such cells carried no weight)
     for dt in ([0, 0, -50.0], [0, -50.0, 0]):
         P = geo.pose_vec_to_mat(torch.zeros(1, 3), torch.tensor([dt])) @ T_src_tgt
         bad = float(loss_fn(dict(out, T_cam=geo.camera_motion_from_ego(P, batch["E"])), batch, enc)[1]["semantic"])
-        assert bad > 1.2 * exact, (dt, bad, exact)
+        assert bad > 2.0 * exact, (dt, bad, exact)
 
 
 def test_semantic_feature_warp_on_the_sam_grid_closed_form():
@@ -498,7 +542,7 @@ def test_semantic_feature_warp_on_the_sam_grid_closed_form():
     source features are its target features moved by two cells, so warping them on the grid
     (cell intrinsics, cell depth) must give the target's exactly where they land inside; a
     tenth of a cell off, or the opposite direction, must not."""
-    from semismd.model.sam import TinySemanticEncoder
+    from semismd.model.sam import TinySemanticEncoder, sam_cell_fraction, sam_content_grid
 
     enc = TinySemanticEncoder()  # 128 px: 96 px wide -> 8 cells of 12 image px
     g = torch.Generator().manual_seed(0)
@@ -516,10 +560,22 @@ def test_semantic_feature_warp_on_the_sam_grid_closed_form():
     def loss(shift_px):
         T = torch.eye(4)[None].clone()
         T[0, 0, 3] = -shift_px * Z / fx  # u_src = u_tgt + fx·tx/Z
-        return float(L.semantic_feature_loss(f_t, f_s, depth, K, K, T, valid))
+        return float(L.semantic_feature_loss(f_t, f_s, depth, K, K, T, valid, usable=valid))
 
-    assert loss(24.0) < 1e-5
-    assert loss(24.0 + 1.2) > 0.05 and loss(-24.0) > 0.05 and loss(0.0) > 0.05
+    # the two target cell columns that land left of the source grid count with the unwarped
+    # comparison (issue 18); every other cell matches exactly.  Cells landing exactly on the grid's
+    # first row or column sit on the edge of the warp's float32 in-view test and may go either way.
+    hg, wg = sam_content_grid(H, W, f_t.shape[-1])
+    w = sam_cell_fraction(valid, f_t.shape[-1])[0, 0, :hg, :wg]
+    d_src = (f_t - f_s).abs().mean(1)[0, :hg, :wg]
+    out_surely = torch.zeros(hg, wg, dtype=torch.bool)
+    out_surely[:, :2] = True
+    out_maybe = out_surely.clone()
+    out_maybe[:, 2] = out_maybe[0] = True
+    lo, hi = (float((d_src * w * o).sum() / w.sum()) for o in (out_surely, out_maybe))
+    assert lo - 1e-5 <= loss(24.0) <= hi + 1e-5 and lo > 0.1
+    at = loss(24.0)
+    assert loss(24.0 + 1.2) > at + 0.02 and min(loss(-24.0), loss(0.0)) > at + 0.2  # measured +0.036, +0.37
 
 
 def test_semantic_feature_option_runs_no_encoder_and_reaches_depth_and_pose():
@@ -602,7 +658,7 @@ def test_semantic_loss_against_its_form_before_issue_14():
             f_old = enc(tgt[n:n + 1] * m)
             f_new = enc(tgt[n:n + 1])
         old = (f_old - enc(warped[n:n + 1] * m)).abs().mean()
-        new = L.semantic_loss(f_new, warped[n:n + 1], valid[n:n + 1], enc, tgt[n:n + 1])
+        new = L.semantic_loss(f_new, warped[n:n + 1], valid[n:n + 1], enc, tgt[n:n + 1], f_src=f_new)
         g_old, = torch.autograd.grad(old, d, retain_graph=True)
         g_new, = torch.autograd.grad(new, d, retain_graph=True)
         cos = torch.nn.functional.cosine_similarity(g_old.flatten(), g_new.flatten(), dim=0)

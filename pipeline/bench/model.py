@@ -343,6 +343,7 @@ def measure(spec: dict) -> dict:
     # "train" measurement under loss.use_semantic=false, the step as their sum.
     sem_fn = getattr(losses_module, "semantic_loss", None)
     sem_new = sem_fn is not None and "f_tgt" in inspect.signature(sem_fn).parameters
+    sem_src = sem_fn is not None and "f_src" in inspect.signature(sem_fn).parameters  # issue 18's form
     if part == "semantic":
         if model.sam is None or sem_fn is None:
             raise ValueError("part 'semantic' needs the SAM encoder and semismd.losses.semantic_loss")
@@ -355,6 +356,7 @@ def measure(spec: dict) -> dict:
         depth_leaf = torch.full((1, 1, spec["height"], spec["width"]), 10.0, device=device, requires_grad=True)
         with torch.no_grad():
             f_tgt = model.sam_features(tgt1) if sem_new else None  # the new forward has it already
+            f_src = model.sam_features(src1) if sem_src else None
 
     def semantic_step():
         depth_leaf.grad = None
@@ -362,7 +364,8 @@ def measure(spec: dict) -> dict:
             warped, valid = inverse_warp(src1, depth_leaf, K1, K1, T1)
             fn_ = losses_module.semantic_loss  # looked up here so that --profile's wrapper labels it
             if sem_new:
-                loss = fn_(f_tgt, warped, valid, model.sam_features, tgt1)
+                loss = (fn_(f_tgt, warped, valid, model.sam_features, tgt1, f_src=f_src)
+                        if sem_src else fn_(f_tgt, warped, valid, model.sam_features, tgt1))
             else:
                 loss = fn_(tgt1, warped, valid, model.sam_features)
         with ranges.range("backward"):
