@@ -157,6 +157,46 @@ def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_module
     assert "no_sam" in printed and "dense AbsRel" in printed
 
 
+
+def test_sigterm_stops_the_learning_benchmark_not_just_its_variant(tmp_path):
+    """SIGTERM (what a scheduler sends) during the first of two variants: the trainer saves its
+    checkpoint and the benchmark stops with 143, the JSON holding the first variant marked as cut
+    short and no second run started (before, the next variant began training as if nothing had
+    happened, so an operator's SIGTERM did not stop the benchmark)."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    out = tmp_path / "learning.json"
+    runs = tmp_path / "runs"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([
+        sys.executable, str(REPO / "jobs" / "benchmark_learning.py"), "--minutes", "10", "--eval-minutes", "0.05",
+        "--train-scenes", "1", "--train-frames", "2", "--val-scenes", "1", "--val-frames", "2",
+        "--variants", "depth_only,no_sam", "--threads", "1", "--shards-dir", str(tmp_path / "shards"),
+        "--runs-dir", str(runs), "--json", str(out), "--set", "tracking.enabled=false",
+        "--set", "data.num_workers=0", "--set", "data.val_num_workers=0"],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while len(list(runs.glob("*/*depth_only/eval/step-*.json"))) < 2:  # trained past its first evaluation
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()[-3000:]
+            time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=180)
+        log = proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 143, log[-3000:]
+    res = json.loads(out.read_text())
+    assert list(res["variants"]) == ["depth_only"], log[-3000:]
+    assert res["variants"]["depth_only"]["stopped_by_signal"] == signal.SIGTERM
+    assert not list(runs.glob("*/*no_sam")), "the second variant started after SIGTERM"
+    assert "variants after it not run" in log
+
 # Bounds from the measured values (docstrings) with a margin for the run-to-run swing: AbsRel about
 # 20 % above what was measured, translation 15 % (its swing between evaluations was 2 cm), δ<1.25
 # below the measured median.  Not the goals of issue 18 (dense AbsRel 0.10, 5 cm), which the model

@@ -243,11 +243,20 @@ def main(argv: list[str] | None = None) -> int:
         res = run(cfg)
         result["variants"][name] = {"overrides": over, "steps": res.step, "run_dir": str(res.run_dir),
                                     "points": read_points(Path(res.run_dir))}
+        if res.signal is not None:
+            # The operator's SIGTERM stopped this variant's training (checkpoint saved): it stops the
+            # benchmark too, with what was measured so far written and marked as cut short.
+            result["variants"][name]["stopped_by_signal"] = res.signal
         json_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = json_path.with_name(json_path.name + ".tmp")
         tmp.write_text(json.dumps(result, indent=1))
         os.replace(tmp, json_path)
         plot(result, plot_path)
+        if res.signal is not None:
+            print("\n" + table(result))
+            print(f"\nbenchmark_learning: signal {res.signal} during variant {name}: stopped, the variants "
+                  f"after it not run; wrote {json_path}", file=sys.stderr)
+            return 128 + int(res.signal)
     print("\n" + table(result))
     print(f"\nwrote {json_path} and {plot_path}")
     return 0
