@@ -10,6 +10,9 @@ decoder's features, so they learn with it):
 * ``supervised``: L1 between the predicted and the true ego motion (axis-angle radians and metres):
   a diagnostic of capacity, no photometry.
 
+``trainable="pose"`` trains the pose network only, on the features of the untrained (frozen) encoder,
+STST and depth decoder: the fast form the default test suite uses (no backward beyond the pose net).
+
 Reported every ``eval_every`` steps: the translation (cm/frame) and rotation (°/frame) error on a
 fixed probe of training pairs and on the validation pairs, in eval mode, beside the two
 predictors a learner must beat: always the training pairs' mean motion, and no motion.
@@ -32,7 +35,9 @@ from semismd.losses import SemiSMDLoss, LossConfig
 from semismd.metrics import pose_errors
 from semismd.model import ModelConfig, SemiSMD
 
+REPO_ROOT = Path(__file__).resolve().parents[2]
 LOSSES = ("photometric", "supervised")
+TRAINABLE = ("all", "pose")
 
 
 @dataclass
@@ -52,6 +57,7 @@ class PoseAloneConfig:
     eval_every: int = 50
     probe_pairs: int = 32
     seed: int = 0
+    trainable: str = "all"  # "all": every parameter; "pose": the pose network only
     model: dict = field(default_factory=dict)
 
 
@@ -98,6 +104,8 @@ def _baseline(batches: list[dict], T_const: torch.Tensor) -> tuple[float, float]
 def run(cfg: PoseAloneConfig, log=print) -> dict:
     if cfg.loss not in LOSSES:
         raise ValueError(f"pose_alone: loss must be one of {LOSSES}, got {cfg.loss!r}")
+    if cfg.trainable not in TRAINABLE:
+        raise ValueError(f"pose_alone: trainable must be one of {TRAINABLE}, got {cfg.trainable!r}")
     torch.manual_seed(cfg.seed)
     t0 = time.perf_counter()
     train = render_pairs(cfg.train_scenes, cfg.train_frames, cfg.height, cfg.width, cfg.train_seed, "train")
@@ -115,6 +123,9 @@ def run(cfg: PoseAloneConfig, log=print) -> dict:
     mcfg = ModelConfig(**cfg.model)
     model = SemiSMD(mcfg)
     model.train()
+    if cfg.trainable == "pose":
+        for name, p in model.named_parameters():
+            p.requires_grad_(name.startswith("pose."))
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
     loss_fn = SemiSMDLoss(LossConfig(use_depth=False, use_curvature=False, use_semantic=False, balance=False))
     rng = np.random.default_rng(cfg.seed)
@@ -167,3 +178,37 @@ def write_json(result: dict, path: str | os.PathLike) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(result, indent=1))
     os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``jobs/benchmark_pose_alone.py``: the model of a recipe (default the synthetic one), the
+    PoseAloneConfig fields as flags; prints the table and writes the JSON."""
+    import argparse
+    import sys
+
+    import yaml
+
+    d = PoseAloneConfig()
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], allow_abbrev=False)
+    for name, value in d.__dict__.items():
+        if name == "model":
+            continue
+        p.add_argument("--" + name.replace("_", "-"), type=type(value), default=value,
+                       choices=LOSSES if name == "loss" else TRAINABLE if name == "trainable" else None)
+    p.add_argument("--recipe", default=str(REPO_ROOT / "jobs" / "configs" / "synthetic.yaml"),
+                   help="the model section of this recipe is the model trained")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--json", default=str(REPO_ROOT / "bench" / "pose_alone.json"))
+    args = p.parse_args(argv)
+    try:
+        model = (yaml.safe_load(Path(args.recipe).read_text()) or {}).get("model") or {}
+    except (OSError, yaml.YAMLError) as e:
+        print(f"benchmark_pose_alone: --recipe {args.recipe}: {e}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads)
+    cfg = PoseAloneConfig(**{k: getattr(args, k) for k in d.__dict__ if k != "model"}, model=model)
+    result = run(cfg)
+    print(table(result))
+    write_json(result, args.json)
+    print(f"wrote {args.json}")
+    return 0
