@@ -34,7 +34,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:  # run as a script from a checkout without the editable install
     sys.path.insert(0, str(REPO_ROOT))
 
-from pipeline.writer import ShardSetMismatchError, ManifestError, verify, write_shards  # noqa: E402
+from pipeline.writer import ShardSetBusyError, ShardSetMismatchError, ManifestError, verify, write_shards  # noqa: E402
 
 from semismd.model.semismd import image_size_problem  # noqa: E402  (the network's size rule, in one place)
 
@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         manifest = write_shards(source, args.out, samples_per_shard=args.samples_per_shard, workers=args.workers,
                                 build_args=build_args, progress=not args.no_progress,
                                 replace_older_schema=args.replace_older_schema)
-    except (ShardSetMismatchError, ManifestError, ValueError) as e:
+    except (ShardSetMismatchError, ShardSetBusyError, ManifestError, ValueError) as e:
         print(f"build_shards {args.command}: error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # object storage or disk failing after retries: not the user's input

@@ -93,7 +93,8 @@ from pipeline import schema, storage
 from pipeline.augment import ColorJitter
 from pipeline.schema import (G, N, OPTIONAL_KINDS, FramePair, SampleSlots, ShardChecksumError, ShardSchemaError,
                              decode_header, decode_pixels, decode_sample, mask_bytes)
-from pipeline.writer import ShardReadError, _die_with_parent, group_samples, iter_tar_stream, read_manifest
+from pipeline.procs import die_with_parent
+from pipeline.writer import ShardReadError, group_samples, iter_tar_stream, read_manifest
 
 log = logging.getLogger(__name__)
 
@@ -888,7 +889,7 @@ def _keep_freed_memory() -> None:
 
 def _worker_init(_worker_id: int, parent_pid: int | None = None) -> None:
     if parent_pid is not None:
-        _die_with_parent(parent_pid)
+        die_with_parent(parent_pid)
     _keep_freed_memory()
 
 

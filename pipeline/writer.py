@@ -44,12 +44,8 @@ import os
 import re
 import shlex
 import shutil
-import signal
-import sys
 import tarfile
 import tempfile
-import threading
-import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -60,6 +56,7 @@ from tqdm import tqdm
 
 from pipeline import schema, storage
 from pipeline.fileio import TMP_MARK, write_atomic
+from pipeline.procs import die_with_parent
 from pipeline.sources.base import ShardSource
 
 MANIFEST_NAME = "manifest.json"
@@ -74,6 +71,15 @@ class ManifestError(ValueError):
 
 class ShardSetMismatchError(ValueError):
     """An output directory already holds shards built with different arguments."""
+
+
+class ShardSetBusyError(ValueError):
+    """Another build is writing the same shard set folder now."""
+
+
+#: the lock file a build holds in a local shard set folder (``flock``; released at the end of the
+#: build, or by the kernel when the builder dies, kill -9 included)
+BUILD_LOCK = ".build.lock"
 
 
 def shard_name(index: int) -> str:
@@ -247,7 +253,30 @@ class _LocalOutput:
         self.dir = Path(where)
 
     def prepare(self) -> None:
+        """Create the folder and take its build lock: two builds of one folder at the same moment
+        would remove each other's temporary files (the sweep of an interrupted run's leftovers)."""
+        import fcntl
+
         self.dir.mkdir(parents=True, exist_ok=True)
+        path = self.dir / BUILD_LOCK
+        try:
+            fh = open(path, "a+")
+        except OSError:  # a read-only set (complete, or the build fails at its first write): nothing to guard
+            self._lock = None
+            return
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            fh.close()
+            raise ShardSetBusyError(f"{self.dir}: another build is writing this shard set now (pid {holder}, "
+                                    f"lock {path}); wait for it to finish, or stop it, then run this again")
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        self._lock = fh
 
     @property
     def staging(self) -> Path:
@@ -274,7 +303,10 @@ class _LocalOutput:
             stale.unlink()
 
     def close(self) -> None:
-        pass
+        lock = getattr(self, "_lock", None)
+        if lock is not None:  # the file stays (unlinking it would let a waiting opener lock a dead inode)
+            lock.close()
+            self._lock = None
 
 
 class _S3Output:
@@ -365,32 +397,8 @@ def _build_shard(source: ShardSource, index: int, specs: list, staging: str) -> 
              "keys": keys}, str(tmp))
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """Make this worker process end when ``parent_pid`` does (kill -9 of the parent included).
-
-    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, then a check that the parent
-    did not die before that took effect.  Elsewhere: a watchdog thread that
-    polls the parent PID.
-    """
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        PR_SET_PDEATHSIG = 1
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
-        if os.getppid() != parent_pid:
-            os._exit(1)
-        return
-
-    def watch():  # pragma: no cover - not Linux
-        while os.getppid() == parent_pid:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True, name="die-with-parent").start()
-
-
 def _worker_init(parent_pid: int) -> None:
-    _die_with_parent(parent_pid)
+    die_with_parent(parent_pid)
     # Each worker builds whole shards on its own core; OpenCV's thread pool would oversubscribe.
     import cv2
 

@@ -442,3 +442,41 @@ def test_builder_workers_die_with_a_killed_parent_and_publish_nothing(tmp_path):
         for w in workers:
             if _alive(w):
                 os.kill(w, signal.SIGKILL)
+
+
+def test_a_second_build_of_the_same_folder_is_refused_while_the_first_runs(tmp_path):
+    """Two launches of one build (an operator's double start, two benchmarks sharing a shard set):
+    the second is refused with exit 2 and a message naming the folder and the first build's pid,
+    and removes nothing (before, its start-up sweep removed the first's temporary shards
+    mid-write).  Then the first is killed with kill -9: the kernel drops its lock, and the next
+    build of the folder runs, finishes what the first left and the set verifies."""
+    import signal
+    import time
+
+    out = tmp_path / "out"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    args = [sys.executable, "jobs/build_shards.py", "synthetic", "--out", str(out), "--scenes", "4",
+            "--frames-per-scene", "4", "--height", "96", "--width", "160", "--samples-per-shard", "1",
+            "--no-progress"]
+    first = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 180
+        while not _published(out):  # the first is building
+            assert first.poll() is None and time.monotonic() < deadline, first.stderr.read()
+            time.sleep(0.05)
+        before = sorted(p.name for p in out.iterdir())
+        second = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+        assert first.poll() is None, "the first build ended before the second was tried: the test proves nothing"
+        assert second.returncode == 2, second.stderr
+        assert str(out) in second.stderr and f"pid {first.pid}" in second.stderr, second.stderr
+        after = set(p.name for p in out.iterdir())
+        assert set(before) <= after, "the refused build removed files of the running one"
+        os.kill(first.pid, signal.SIGKILL)  # the lock must not outlive its holder
+        first.wait(timeout=30)
+    finally:
+        if first.poll() is None:
+            first.kill()
+            first.wait()
+    again = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr
+    assert verify(out).ok

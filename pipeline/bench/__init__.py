@@ -19,14 +19,10 @@ from __future__ import annotations
 import os
 import signal
 
-from pipeline.writer import _die_with_parent
+from pipeline.procs import die_with_parent  # noqa: F401  (re-exported for the benchmarks)
 
 #: process groups (one per measuring child, started with start_new_session=True) to kill on exit
 LIVE_GROUPS: set[int] = set()
-
-
-#: the one implementation, shared with the shard builder's and the loader's workers
-die_with_parent = _die_with_parent
 
 
 def kill_live_groups() -> None:

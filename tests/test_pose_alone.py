@@ -1,0 +1,75 @@
+"""The pose network on its own learns the ego motion (issue 18): with the synthetic world's exact
+depth in the warp, the photometric loss alone must bring its error on the training pairs below
+that of always predicting their mean motion.
+
+This catches a pose net that cannot learn (the form before issue 18 went 72 -> 104 cm and then
+diverged, worse than the mean's ~40 cm), a motion applied with the wrong sign or frame order in
+the warp, a gradient that never reaches the pose head (a zero-initialised last layer left without
+one), and bounds that clip the motion (a tanh bound below the world's per-frame motion).
+
+The yardstick is computed here, independently of the code under test: the training pairs' true
+motions ``T_src_tgt = inv(T_world_ego(source)) @ T_world_ego(target)`` straight from the world's
+trajectories (numpy), their mean, and the mean distance to it.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from pathlib import Path
+
+from pipeline.bench.pose_alone import PoseAloneConfig, run
+from pipeline.sources.synthetic import SyntheticWorld
+
+REPO = Path(__file__).resolve().parents[1]
+SCENES, FRAMES = 2, 8  # 16 training pairs
+
+
+def _true_translations(world: SyntheticWorld) -> np.ndarray:
+    """[pairs, 3] metres: the translation of T_src_tgt for every pair, in the world's own order."""
+    out = []
+    for spec in world.specs():
+        sc = world.scene(spec.scene)
+        T_tgt = sc.T_world_ego(float(spec.frame))
+        T_src = sc.T_world_ego(float(world.source_frame(spec.frame)))
+        out.append((np.linalg.inv(T_src) @ T_tgt)[:3, 3])
+    return np.array(out)
+
+
+def test_mean_motion_yardstick_matches_the_world():
+    """The benchmark's 'predict the mean' baseline is the mean distance of the true motions to their
+    mean (a numpy computation from the trajectories); a swapped frame order would not change the
+    distance but a wrong source frame would."""
+    world = SyntheticWorld(SCENES, FRAMES, 64, 96, seed=0, split="train")
+    t = _true_translations(world)
+    mean_cm = 100 * float(np.linalg.norm(t - t.mean(0), axis=1).mean())
+    zero_cm = 100 * float(np.linalg.norm(t, axis=1).mean())
+    assert 20.0 < mean_cm < zero_cm  # the world moves about 1 m per frame, with some spread
+
+
+@pytest.fixture(scope="module")
+def pose_run():
+    model = yaml.safe_load((REPO / "jobs" / "configs" / "synthetic.yaml").read_text())["model"]
+    cfg = PoseAloneConfig(train_scenes=SCENES, train_frames=FRAMES, val_scenes=1, val_frames=4, steps=STEPS,
+                          eval_every=EVAL_EVERY, batch_size=BATCH, lr=LR, probe_pairs=SCENES * FRAMES,
+                          trainable=TRAINABLE, model=model)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)  # as measured: the trajectory depends on the thread count's float rounding
+    try:
+        return run(cfg, log=lambda *a: None)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_the_pose_net_alone_beats_the_mean_motion_on_the_training_pairs(pose_run):
+    world = SyntheticWorld(SCENES, FRAMES, 64, 96, seed=0, split="train")
+    t = _true_translations(world)
+    mean_cm = 100 * float(np.linalg.norm(t - t.mean(0), axis=1).mean())
+    zero_cm = 100 * float(np.linalg.norm(t, axis=1).mean())
+    pts = pose_run["points"]
+    # the untrained net predicts no motion (zero-initialised head), so it scores the zero predictor
+    assert pts[0]["train_trans_cm"] == pytest.approx(zero_cm, rel=1e-3)
+    assert pose_run["baselines"]["mean"]["train"][0] == pytest.approx(mean_cm, rel=0.02)
+    late = [p["train_trans_cm"] for p in pts if p["step"] >= LATE_FROM]
+    assert np.mean(late) < FACTOR * mean_cm, ([round(p["train_trans_cm"], 1) for p in pts], mean_cm)
