@@ -197,6 +197,24 @@ def test_sigterm_stops_the_learning_benchmark_not_just_its_variant(tmp_path):
     assert not list(runs.glob("*/*no_sam")), "the second variant started after SIGTERM"
     assert "variants after it not run" in log
 
+
+def test_equal_steps_comparison_takes_each_variants_evaluation_at_the_common_step():
+    """Variants are compared at equal steps as well as equal minutes: the common step is the fewest
+    any variant reached (here 250), and each variant contributes its last evaluation at or before
+    it, never a later one (which would credit a faster variant with training the slower never had)."""
+    from pipeline.bench.learning import at_equal_steps, table_equal_steps
+
+    def pt(step, dense):
+        return {"step": step, "minutes": step / 50, "dense_abs_rel": dense, "dense_a1": 0.5, "abs_rel": 0.4,
+                "a1": 0.5, "trans_cm": 50.0}
+
+    result = {"variants": {"fast": {"points": [pt(0, 0.7), pt(200, 0.5), pt(300, 0.4), pt(400, 0.3)]},
+                           "slow": {"points": [pt(0, 0.7), pt(120, 0.6), pt(250, 0.45)]}}}
+    S, pts = at_equal_steps(result)
+    assert S == 250 and pts["fast"]["step"] == 200 and pts["slow"]["step"] == 250
+    text = table_equal_steps(result)
+    assert "step 250" in text and "0.500" in text and "0.450" in text and "0.300" not in text
+
 # Bounds from the measured values (docstrings) with a margin for the run-to-run swing: AbsRel about
 # 20 % above what was measured, translation 15 % (its swing between evaluations was 2 cm), δ<1.25
 # below the measured median.  Not the goals of issue 18 (dense AbsRel 0.10, 5 cm), which the model

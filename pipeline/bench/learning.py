@@ -172,6 +172,30 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def at_equal_steps(result: dict) -> tuple[int, dict[str, dict]]:
+    """The variants compared at equal steps as well as equal minutes (the machine is shared, so the
+    minutes a step takes vary): S = the fewest steps any variant reached, and for each variant its
+    last evaluation at or before step S -> (S, {name: point})."""
+    ends = [v["points"][-1]["step"] for v in result["variants"].values() if v["points"]]
+    if not ends:
+        return 0, {}
+    S = min(ends)
+    return S, {name: max((p for p in v["points"] if p["step"] <= S), key=lambda p: p["step"])
+               for name, v in result["variants"].items() if v["points"]}
+
+
+def table_equal_steps(result: dict) -> str:
+    S, pts = at_equal_steps(result)
+    head = (f"{'variant':<16} {'step':>6} {'minutes':>7} {'dense AbsRel':>12} {'dense δ<1.25':>12} "
+            f"{'LiDAR AbsRel':>12} {'val t cm':>8}")
+    lines = [f"at equal steps (the last evaluation at or before step {S}, the fewest any variant reached):",
+             head, "-" * len(head)]
+    for name, p in pts.items():
+        lines.append(f"{name:<16} {p['step']:>6d} {p['minutes']:>7.1f} {_f(p['dense_abs_rel'], '12.3f')} "
+                     f"{_f(p['dense_a1'], '12.3f')} {p['abs_rel']:>12.3f} {p['trans_cm']:>8.1f}")
+    return "\n".join(lines)
+
+
 def parser(doc: str = __doc__) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=doc.split("\n\n")[0], allow_abbrev=False)
     p.add_argument("--minutes", type=float, default=30.0, help="training wall-clock budget per variant")
@@ -253,10 +277,10 @@ def main(argv: list[str] | None = None) -> int:
         os.replace(tmp, json_path)
         plot(result, plot_path)
         if res.signal is not None:
-            print("\n" + table(result))
+            print("\n" + table(result) + "\n\n" + table_equal_steps(result))
             print(f"\nbenchmark_learning: signal {res.signal} during variant {name}: stopped, the variants "
                   f"after it not run; wrote {json_path}", file=sys.stderr)
             return 128 + int(res.signal)
-    print("\n" + table(result))
+    print("\n" + table(result) + "\n\n" + table_equal_steps(result))
     print(f"\nwrote {json_path} and {plot_path}")
     return 0
