@@ -127,6 +127,12 @@ def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_module
     assert rc == 0
     res = json.loads(out.read_text())
     assert list(res["variants"]) == ["depth_only", "no_sam"] and out.with_suffix(".png").exists()
+    # the constant-motion yardsticks come from the worlds' trajectories; the untrained net predicts no
+    # motion, so the trainer's evaluation of it must score the "no motion" yardstick
+    base = res["config"]["motion_baselines"]
+    assert base["mean"]["val_cm"] < base["zero"]["val_cm"]
+    for v in res["variants"].values():
+        assert v["points"][0]["trans_cm"] == pytest.approx(base["zero"]["val_cm"], rel=1e-4)
     for name, v in res["variants"].items():
         pts = v["points"]
         assert pts[0]["step"] == 0 and pts[-1]["step"] == v["steps"] > 0, (name, pts)

@@ -15,7 +15,7 @@ Variants: ``full``, ``no_stst``, ``no_sam``, ``no_dm``, ``no_curvature``, ``no_d
 (the sparse depth loss alone), any named ablation of ``jobs/configs/ablations/`` (e.g. ``t3-1``), and
 ``NAME=key=value;key=value`` for an ad-hoc variant (``lr2e4=optim.lr=2e-4``).
 
-JSON: ``{"config": {...}, "variants": {name: {"overrides": [...], "steps": ..., "points": [{"minutes",
+JSON: ``{"config": {..., "motion_baselines": {"mean"|"zero": {"train_cm", "val_cm"}}}, "variants": {name: {"overrides": [...], "steps": ..., "points": [{"minutes",
 "step", "abs_rel", "a1" (LiDAR), "dense_abs_rel", "dense_a1" (exact dense depth), "trans_cm",
 "rot_deg" (validation pairs), "train_trans_cm", "train_rot_deg" (training pairs, None at step 0),
 "cameras": {cam: dense AbsRel}}, ...]}}}``.
@@ -75,6 +75,34 @@ def build_world(out: Path, split: str, scenes: int, frames: int, height: int, wi
     manifest = write_shards(world, out, samples_per_shard=per_shard, workers=workers, progress=False)
     print(f"{split} shards: {out} ({manifest['total_samples']} samples, seed {seed}; "
           f"{time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+def true_translations(world) -> "np.ndarray":
+    """[pairs, 3] metres: the translation of each pair's T_src_tgt = inv(T_world_ego(source)) @
+    T_world_ego(target), from the world's trajectories (no rendering)."""
+    import numpy as np
+
+    out = []
+    for spec in world.specs():
+        sc = world.scene(spec.scene)
+        T_src = sc.T_world_ego(float(world.source_frame(spec.frame)))
+        out.append((np.linalg.inv(T_src) @ sc.T_world_ego(float(spec.frame)))[:3, 3])
+    return np.array(out)
+
+
+def motion_baselines(train_world, val_world) -> dict:
+    """The translation error (cm/frame) of the two constant predictors a pose net must beat: always the
+    training pairs' mean motion, and no motion; on the training and on the validation pairs."""
+    import numpy as np
+
+    tr, va = true_translations(train_world), true_translations(val_world)
+    mean = tr.mean(0)
+
+    def err(t, c):
+        return 100.0 * float(np.linalg.norm(t - c, axis=1).mean())
+
+    return {"mean": {"train_cm": err(tr, mean), "val_cm": err(va, mean)},
+            "zero": {"train_cm": err(tr, 0.0), "val_cm": err(va, 0.0)}}
 
 
 def read_points(run_dir: Path) -> list[dict]:
@@ -148,9 +176,19 @@ def _f(v, fmt: str) -> str:
 
 
 def table(result: dict) -> str:
+    """Per variant at the end of its budget; ``last-3 dense`` is the median dense AbsRel of its last
+    three evaluations (the runs swing between evaluations, so one point can mislead)."""
+    import numpy as np
+
     head = (f"{'variant':<16} {'steps':>6} {'dense AbsRel':>12} {'dense δ<1.25':>12} {'LiDAR AbsRel':>12} "
-            f"{'LiDAR δ<1.25':>12} {'val t cm':>8} {'train t cm':>10} {'val r °':>7} {'best dense':>10}")
+            f"{'LiDAR δ<1.25':>12} {'val t cm':>8} {'train t cm':>10} {'val r °':>7} {'best dense':>10} "
+            f"{'last-3 dense':>12}")
     lines = [head, "-" * len(head)]
+    for key, label in (("mean", "predict mean t"), ("zero", "predict no t")):
+        b = (result.get("config") or {}).get("motion_baselines", {}).get(key)
+        if b:
+            lines.append(f"{label:<16} {'':>6} {'':>12} {'':>12} {'':>12} {'':>12} {b['val_cm']:>8.1f} "
+                         f"{b['train_cm']:>10.1f}")
     first = True
     for name, v in result["variants"].items():
         pts = v["points"]
@@ -168,7 +206,8 @@ def table(result: dict) -> str:
         lines.append(f"{name:<16} {last['step']:>6d} {_f(last['dense_abs_rel'], '12.3f')} {_f(last['dense_a1'], '12.3f')} "
                      f"{last['abs_rel']:>12.3f} {last['a1']:>12.3f} {last['trans_cm']:>8.1f} "
                      f"{_f(last['train_trans_cm'], '10.1f')} {last['rot_deg']:>7.3f} "
-                     f"{_f(min(dense) if dense else None, '10.3f')}")
+                     f"{_f(min(dense) if dense else None, '10.3f')} "
+                     f"{_f(float(np.median(dense[-3:])) if dense else None, '12.3f')}")
     return "\n".join(lines)
 
 
@@ -240,13 +279,20 @@ def main(argv: list[str] | None = None) -> int:
     build_world(shards / "train", "train", args.train_scenes, args.train_frames, args.height, args.width,
                 args.train_seed, 16, 2)
     build_world(shards / "val", "val", args.val_scenes, args.val_frames, args.height, args.width, args.val_seed, 4, 2)
+    from pipeline.sources.synthetic import SyntheticWorld
+
+    baselines = motion_baselines(
+        SyntheticWorld(args.train_scenes, args.train_frames, args.height, args.width, seed=args.train_seed,
+                       split="train"),
+        SyntheticWorld(args.val_scenes, args.val_frames, args.height, args.width, seed=args.val_seed, split="val"))
     eval_minutes = args.eval_minutes or args.minutes / 10
     stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
     result = {"config": {"minutes": args.minutes, "eval_minutes": eval_minutes, "height": args.height,
                          "width": args.width, "train_seed": args.train_seed, "val_seed": args.val_seed,
                          "train_pairs": args.train_scenes * args.train_frames,
                          "val_pairs": args.val_scenes * args.val_frames, "threads": args.threads,
-                         "recipe": str(RECIPE.relative_to(REPO_ROOT)), "extra": args.set, "started": stamp},
+                         "recipe": str(RECIPE.relative_to(REPO_ROOT)), "extra": args.set, "started": stamp,
+                         "motion_baselines": baselines},
               "variants": {}}
     json_path = Path(args.json)
     plot_path = Path(args.plot) if args.plot else json_path.with_suffix(".png")
