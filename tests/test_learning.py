@@ -59,7 +59,11 @@ def _train(worlds: Path, tmp_path: Path, steps: int, *sets: str) -> list[dict]:
     finally:
         torch.set_num_threads(threads)
     evals = sorted((Path(res.run_dir) / "eval").glob("step-*.json"))
-    return [json.loads(p.read_text())["metrics"] for p in evals]
+    metrics = [json.loads(p.read_text())["metrics"] for p in evals]
+    # the trajectory, for re-measuring the bounds (pytest -s shows it; a failure shows it anyway)
+    print(f"learning run, {steps} steps: (dense AbsRel, dense δ<1.25, cm/frame, LiDAR AbsRel) per evaluation:",
+          [tuple(round(x, 3) for x in _summary(m)) for m in metrics])
+    return metrics
 
 
 def _summary(m: dict) -> tuple[float, float, float, float]:

@@ -24,6 +24,13 @@ from pipeline.sources.synthetic import SyntheticWorld
 
 REPO = Path(__file__).resolve().parents[1]
 SCENES, FRAMES = 2, 8  # 16 training pairs
+# The pose net alone (the rest of the model frozen at its initialisation: no backward beyond the pose
+# net, ~0.9 s a step here), batch 2, lr 5e-4, evaluated every 25 steps on all 16 training pairs.
+# Measured (2 threads): 111.0 (no motion) -> 53.6 / 36.0 / 37.4 / 31.7 cm at steps 25 / 50 / 75 / 100
+# (then 45.2 / 32.2 at 125 / 150) against 46.8 for the mean motion: the mean of steps 50-100 is 0.75x
+# the mean predictor's; the bound leaves a margin for the evaluations' swing (+-7 cm).
+STEPS, EVAL_EVERY, BATCH, LR, TRAINABLE = 100, 25, 2, 5e-4, "pose"
+LATE_FROM, FACTOR = 50, 0.9
 
 
 def _true_translations(world: SyntheticWorld) -> np.ndarray:
@@ -70,6 +77,6 @@ def test_the_pose_net_alone_beats_the_mean_motion_on_the_training_pairs(pose_run
     pts = pose_run["points"]
     # the untrained net predicts no motion (zero-initialised head), so it scores the zero predictor
     assert pts[0]["train_trans_cm"] == pytest.approx(zero_cm, rel=1e-3)
-    assert pose_run["baselines"]["mean"]["train"][0] == pytest.approx(mean_cm, rel=0.02)
+    assert pose_run["baselines"]["mean"]["train"][0] == pytest.approx(mean_cm, rel=1e-6)
     late = [p["train_trans_cm"] for p in pts if p["step"] >= LATE_FROM]
     assert np.mean(late) < FACTOR * mean_cm, ([round(p["train_trans_cm"], 1) for p in pts], mean_cm)
