@@ -455,8 +455,10 @@ def test_a_second_build_of_the_same_folder_is_refused_while_the_first_runs(tmp_p
 
     out = tmp_path / "out"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    args = [sys.executable, "jobs/build_shards.py", "synthetic", "--out", str(out), "--scenes", "4",
-            "--frames-per-scene", "4", "--height", "96", "--width", "160", "--samples-per-shard", "1",
+    # 32 samples at 128x192: long enough that the second launch (its imports take seconds) meets the
+    # first still building (16 at 96x160 were done before it: the guard below caught that)
+    args = [sys.executable, "jobs/build_shards.py", "synthetic", "--out", str(out), "--scenes", "8",
+            "--frames-per-scene", "4", "--height", "128", "--width", "192", "--samples-per-shard", "1",
             "--no-progress"]
     first = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -470,7 +472,9 @@ def test_a_second_build_of_the_same_folder_is_refused_while_the_first_runs(tmp_p
         assert second.returncode == 2, second.stderr
         assert str(out) in second.stderr and f"pid {first.pid}" in second.stderr, second.stderr
         after = set(p.name for p in out.iterdir())
-        assert set(before) <= after, "the refused build removed files of the running one"
+        # each file there before is still there, or (a shard the first was writing) published by the first
+        lost = [n for n in before if n not in after and n.split(".tmp-")[0] not in after]
+        assert not lost, f"the refused build removed files of the running one: {lost}"
         os.kill(first.pid, signal.SIGKILL)  # the lock must not outlive its holder
         first.wait(timeout=30)
     finally:
