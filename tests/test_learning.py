@@ -86,8 +86,9 @@ def test_a_short_run_learns_metric_depth_and_ego_motion_on_worlds_it_never_saw(w
     exact dense depth and the ego-motion error fall well below the untrained model's and δ<1.25 rises.
     Measured (64x96, 2 threads, the paper's pose net of issue 18): step 0 dense AbsRel 0.742, δ<1.25
     0.022, translation 88 cm/frame (the untrained net predicts exactly no motion); the last three
-    evaluations dense AbsRel 0.453 / 0.473 / 0.485, δ<1.25 0.47 / 0.20 / 0.58, translation 70 / 70 /
-    68 cm, LiDAR AbsRel 0.395 / 0.446 / 0.425.  Fails when the schedule is not applied (lr 0), the
+    evaluations dense AbsRel 0.419 / 0.505 / 0.463, δ<1.25 0.47 / 0.24 / 0.51, translation 70 / 69 /
+    69 cm, LiDAR AbsRel 0.363 / 0.481 / 0.398 (re-measured after the semantic term's fix of issue 18;
+    before it 0.453 / 0.473 / 0.485 dense).  Fails when the schedule is not applied (lr 0), the
     depth loss's gradient is cut or its sign flipped, the pose net receives no gradient, or the
     evaluation reads another frame's truth."""
     evals = _train(worlds, tmp_path, 120, "eval.every_steps=20")
