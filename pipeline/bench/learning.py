@@ -77,7 +77,7 @@ def build_world(out: Path, split: str, scenes: int, frames: int, height: int, wi
           f"{time.perf_counter() - t0:.0f} s)", flush=True)
 
 
-def true_translations(world) -> "np.ndarray":
+def true_translations(world):
     """[pairs, 3] metres: the translation of each pair's T_src_tgt = inv(T_world_ego(source)) @
     T_world_ego(target), from the world's trajectories (no rendering)."""
     import numpy as np
