@@ -10,7 +10,7 @@
 * ``pipeline.bench.balance``: the loss balance's multipliers step by step, per ``balance_momentum``.
 
 Child processes end with their parent, however it ends: each child asks the kernel for SIGKILL when
-its parent dies (``die_with_parent``: Linux ``PR_SET_PDEATHSIG``, then a check that the parent did
+its parent dies (``pipeline.procs.die_with_parent``: Linux ``PR_SET_PDEATHSIG``, then a check that the parent did
 not die first), which covers kill -9 of the parent; and the parent turns SIGTERM and SIGINT into a
 clean exit that kills its children first (``end_children_on_signal``).
 """
@@ -19,7 +19,6 @@ from __future__ import annotations
 import os
 import signal
 
-from pipeline.procs import die_with_parent  # noqa: F401  (re-exported for the benchmarks)
 
 #: process groups (one per measuring child, started with start_new_session=True) to kill on exit
 LIVE_GROUPS: set[int] = set()

@@ -70,7 +70,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from pipeline import loader as L
 from pipeline import schema
-from pipeline.bench import die_with_parent, end_children_on_signal
+from pipeline.bench import end_children_on_signal
+from pipeline.procs import die_with_parent
 from pipeline.fileio import write_atomic
 from pipeline.imageops import crop_resize_image
 from pipeline.schema import G, N, image_member, make_key

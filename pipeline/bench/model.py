@@ -26,7 +26,7 @@ or stand-in encoder choice and its own default loss); the benchmark code is this
 ``--rss-limit-gib`` (default 20) kills a measurement whose resident memory passes the
 limit and reports it as such: the machine's other processes are not put at risk.  A
 measuring process ends with the benchmark, however the benchmark ends (SIGTERM, Ctrl-C,
-kill -9: ``pipeline.bench.die_with_parent`` in the child, ``end_children_on_signal`` in the
+kill -9: ``pipeline.procs.die_with_parent`` in the child, ``end_children_on_signal`` in the
 parent), and a measurement is never left running on the machine.
 
     python jobs/benchmark_model.py --sam mobilesam --threads 2 --json bench/model.json
@@ -56,7 +56,8 @@ import time
 import warnings
 from pathlib import Path
 
-from pipeline.bench import LIVE_GROUPS, die_with_parent, end_children_on_signal
+from pipeline.bench import LIVE_GROUPS, end_children_on_signal
+from pipeline.procs import die_with_parent
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 JOB = REPO_ROOT / "jobs" / "benchmark_model.py"  # what a measuring subprocess runs
