@@ -103,10 +103,10 @@ def test_a_short_run_learns_metric_depth_and_ego_motion_on_worlds_it_never_saw(w
 @pytest.mark.slow
 def test_a_longer_run_learns_depth_and_ego_motion(worlds, tmp_path):
     """400 steps of the full model (25 epochs of the 16 pairs, about 8 minutes), evaluated every 50.
-    Measured (2 threads, the pose net of issue 18): the last three evaluations dense AbsRel 0.523 /
-    0.388 / 0.394, δ<1.25 0.55 / 0.63 / 0.63, translation 72 / 70 / 71 cm, LiDAR AbsRel 0.469 / 0.339
-    / 0.345 (from 0.742, 0.022, 88, 0.744 at step 0).  Far from the goals: docs/benchmarks.md, the
-    learning benchmark."""
+    Measured (2 threads, the pose net of issue 18, after the semantic term's fix): the last three
+    evaluations dense AbsRel 0.426 / 0.415 / 0.429, δ<1.25 0.57 / 0.58 / 0.58, translation 72 / 71 /
+    71 cm, LiDAR AbsRel 0.361 / 0.352 / 0.364 (from 0.742, 0.022, 88, 0.744 at step 0; before the fix
+    0.523 / 0.388 / 0.394 dense).  Far from the goals: docs/benchmarks.md, the learning benchmark."""
     evals = _train(worlds, tmp_path, 400, "train.epochs=25", "eval.every_steps=50")
     first, last = _summary(evals[0]), _settled(evals)
     assert last[0] < LEARN_400["dense_abs_rel"], (first, last)

@@ -121,7 +121,9 @@ def test_bad_inputs_are_refused():
                                          ("pose_max_rotation", True), ("pose_input", "flow"),
                                          ("num_frames", 3), ("use_sam", 1), ("depth_head", "dpt"),
                                          ("sam_input_size", 1000), ("sam_input_size", 2048), ("sam_input_size", 48),
-                                         ("sam_chunk", -1), ("sam_crop_to_content", 1), ("sam_grad_checkpoint", "yes")])
+                                         ("sam_chunk", -1), ("sam_crop_to_content", 1), ("sam_grad_checkpoint", "yes"),
+                                         ("pose_correlation_radius", -1), ("pose_correlation_radius", True),
+                                         ("pose_correlation_radius", 1.5)])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"ModelConfig\\..*{field}"):
         ModelConfig(**{field: value})
@@ -574,12 +576,17 @@ def _trained_pose_model(**kw):
     return model
 
 
-@pytest.mark.parametrize("pose_input", ["features", "pixels"])
-def test_every_camera_reaches_the_one_ego_motion(pose_input):
+def test_pose_correlation_needs_the_feature_input():
+    with pytest.raises(ValueError, match="ModelConfig.pose_correlation_radius.*pose_input='features'"):
+        ModelConfig(pose_input="pixels", pose_correlation_radius=2)
+
+
+@pytest.mark.parametrize("pose_input,radius", [("features", 0), ("pixels", 0), ("features", 2)])
+def test_every_camera_reaches_the_one_ego_motion(pose_input, radius):
     """Changing the frames of any one camera, the front one or any other, changes the predicted ego
-    motion of its sample (and of no other sample).  Catches a rig motion read from one camera (the
-    front's) or a camera dropped from the mean."""
-    model = _trained_pose_model(pose_input=pose_input)
+    motion of its sample (and of no other sample, the cost volumes' running statistics frozen in eval
+    mode).  Catches a rig motion read from one camera (the front's) or a camera dropped from the mean."""
+    model = _trained_pose_model(pose_input=pose_input, pose_correlation_radius=radius)
     images, K, E = make_batch(2, seed=7)
     with torch.no_grad():
         base = model(images, K, E)["translation"]
@@ -599,7 +606,7 @@ def test_cameras_that_disagree_are_combined_not_one_of_them_taken():
     images, K, E = make_batch(2, seed=8)
     seen = {}
     h1 = model.pose.decoder.register_forward_hook(lambda m, i, o: seen.__setitem__("cams", o.detach().clone()))
-    h2 = model.pose.head.register_forward_hook(lambda m, i, o: seen.__setitem__("rig", i[0].detach().clone()))
+    h2 = model.pose.head[0].register_forward_hook(lambda m, i, o: seen.__setitem__("rig", i[0].detach().clone()))
     with torch.no_grad():
         model(images, K, E)
     h1.remove()
@@ -607,6 +614,86 @@ def test_cameras_that_disagree_are_combined_not_one_of_them_taken():
     per_cam = seen["cams"].mean(dim=(2, 3)).reshape(2, 6, -1)  # [B, N, hidden]
     assert (per_cam.std(dim=1) > 1e-4).any()  # the cameras do disagree
     torch.testing.assert_close(seen["rig"], per_cam.mean(dim=1))
+
+
+def test_local_correlation_peaks_at_the_shift_between_the_frames():
+    """The cost volume against a closed form: a source that is the target moved by (dy, dx) cells
+    matches it exactly (cosine 1) in channel (dy+r)(2r+1) + (dx+r) wherever the moved cell lies in the
+    grid, the other displacements score less, displacements off the grid score 0, and the features'
+    scale does not matter.  Catches dy/dx swapped, a sign flipped (the source read at -d), a missing
+    normalisation, or the padding read as a match."""
+    from semismd.model.pose import local_correlation
+
+    g = torch.Generator().manual_seed(0)
+    t = torch.randn(2, 64, 10, 12, generator=g)  # 64 channels: chance cosines stay near 0 (sd 1/8)
+    r, dy, dx = 3, 1, -2
+    s = torch.zeros_like(t)
+    s[:, :, dy:, :dx] = t[:, :, :-dy, -dx:]  # s(y+dy, x+dx) = t(y, x)
+    c = local_correlation(t, 5.0 * s, r)
+    assert c.shape == (2, 49, 10, 12)
+    k = (dy + r) * (2 * r + 1) + (dx + r)
+    inside = c[:, k, :10 - dy, -dx:]  # cells whose moved position lies in the grid
+    torch.testing.assert_close(inside, torch.ones_like(inside), rtol=0, atol=1e-5)
+    others = torch.cat([c[:, :k], c[:, k + 1:]], dim=1)[:, :, :10 - dy, -dx:]
+    assert others.max() < 0.9
+    # (dy, dx) = (-3, -3) looks up s(y-3, x-3): off the grid for the first three rows and columns
+    assert torch.equal(c[:, 0, :3, :], torch.zeros(2, 3, 12)) and torch.equal(c[:, 0, :, :3], torch.zeros(2, 10, 3))
+
+
+def test_running_standardize_against_numpy():
+    """The cost-volume profiles' standardiser: in train mode its statistics are the cumulative mean and
+    variance of the batches seen (numpy) for the first 1/momentum batches, then an exponential average;
+    eval mode uses them without updating; batch size 1 works; no gradient reaches the statistics.
+    Catches the variance of the last batch used instead of the running one, eval mode updating, or a
+    momentum applied from the first batch (which would leave the start-up statistics at ~0 and 1)."""
+    from semismd.model.pose import RunningStandardize
+
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3.0, 2.0, size=(int(rng.integers(1, 4)), 2, 5)) for _ in range(6)]
+    norm = RunningStandardize((2, 5), momentum=0.1).train()
+    for b in batches:
+        out = norm(torch.tensor(b, dtype=torch.float32, requires_grad=True))
+    seen = np.concatenate(batches)
+    # cumulative over batches: the mean of the batch means and of the batch second moments
+    mean = np.mean([b.mean(0) for b in batches], axis=0)
+    var = np.mean([(b ** 2).mean(0) for b in batches], axis=0) - mean ** 2
+    np.testing.assert_allclose(norm.mean.numpy(), mean, rtol=1e-5)
+    np.testing.assert_allclose(norm.var.numpy(), var, rtol=1e-4)
+    assert abs(norm.mean.mean().item() - seen.mean()) < 0.5
+    out.sum().backward()  # the graph runs through x only
+    assert not norm.mean.requires_grad
+    norm.eval()
+    x = torch.tensor(batches[0], dtype=torch.float32)
+    y = norm(x)
+    np.testing.assert_allclose(y.numpy(), (batches[0] - mean) / np.sqrt(var + 1e-6), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(norm.mean.numpy(), mean, rtol=1e-5)  # eval mode did not update
+    # past 1/momentum batches: the exponential average with the momentum
+    norm.train()
+    before = norm.mean.clone().numpy()
+    for _ in range(10):
+        norm(torch.tensor(batches[1], dtype=torch.float32))
+    norm(torch.tensor(batches[2], dtype=torch.float32))
+    # the first of these was batch 7: m = max(0.1, 1/7) = 1/7, then 1/8, 1/9, 1/10, 0.1 ...
+    expect = before
+    for i, b in enumerate([batches[1]] * 10 + [batches[2]]):
+        m = max(0.1, 1.0 / (7 + i))
+        expect = (1 - m) * expect + m * b.mean(0)
+    np.testing.assert_allclose(norm.mean.numpy(), expect, rtol=1e-5)
+
+
+def test_running_standardize_is_bounded_at_batch_size_one():
+    """A batch updates the statistics before it is standardised, so at batch size 1 the n-th value lies
+    within sqrt(n - 1) standard deviations of the running mean (the cumulative start), however far out
+    it is, and the first is exactly 0: no blow-up from a variance estimated on too few samples.  Catches
+    the statistics updated after the batch is standardised (the first steps would divide by ~0)."""
+    from semismd.model.pose import RunningStandardize
+
+    norm = RunningStandardize((3,), momentum=0.01).train()
+    assert torch.equal(norm(torch.tensor([[5.0, -2.0, 7.0]])), torch.zeros(1, 3))
+    for n, v in enumerate([5.001, 4.999, 1e4], start=2):
+        out = norm(torch.tensor([[v, -2.0 + (v - 5.0), 7.0]]))
+        assert out.abs().max() <= math.sqrt(n - 1) + 1e-4, (n, out)
+    assert out.abs().max() > 1.0  # the outlier does stand out
 
 
 def test_the_frames_reach_the_pose_net_target_first():

@@ -25,6 +25,16 @@ M = B·G·N images:
    the ego motion T_src_tgt in the ego frame: axis-angle ``w`` (radians) and translation ``t``
    (metres), each bounded, ``w = max_rotation · tanh(o_w)``, ``t = max_translation · tanh(o_t)``.
 
+Cost volumes (``correlation_radius`` r > 0, an option that changes the method): at every level the
+two STST grids of a camera are compared explicitly, the cosine similarity of each target cell with
+the source cells within r cells (``local_correlation``, FlowNetC's cost volume); averaged over the
+grid, layer-normalised over the (2r+1)^2 displacements and standardised over the training pairs
+(``RunningStandardize``), each camera's profile goes through a linear map of its own; the mean over
+the cameras joins the LayerNorm'd rig feature before the MLP.  Why: the paper's form scores what
+always predicting the training mean motion scores on held-out worlds, even supervised; a linear
+probe of its pooled features does no better, while one of these profiles, computed from the same
+untrained features, halves that error (docs/benchmarks.md, the pose network on its own).
+
 Why not each camera's motion in its own frame, converted by E_n and averaged (the form before
 issue 18): measured not to learn even under direct supervision (translation error 78-126 cm/frame
 at 64x96, worse than always predicting the training mean); and a constant per-camera output
@@ -43,7 +53,7 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-__all__ = ["PoseNet", "POSE_INPUTS"]
+__all__ = ["PoseNet", "POSE_INPUTS", "local_correlation"]
 
 POSE_INPUTS = ("features", "pixels")
 #: Channels of the raw-pixel pose encoder's five stride-2 convs (``pose_input='pixels'``).
@@ -54,6 +64,49 @@ def _conv(cin: int, cout: int, k: int = 3, stride: int = 1) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, k, stride=stride, padding=k // 2), nn.ReLU(inplace=True))
 
 
+def local_correlation(target: torch.Tensor, source: torch.Tensor, radius: int) -> torch.Tensor:
+    """Cosine similarity of each target cell with the source cells around it (FlowNetC's cost volume).
+
+    target, source [M,C,h,w] -> [M,(2r+1)^2,h,w]: channel ``(dy+r)·(2r+1) + (dx+r)`` holds
+    ``<t(y,x), s(y+dy,x+dx)> / (|t||s|)`` for displacements dy, dx in [-r, r] cells (0 where the
+    source cell lies outside the grid).  Computed in fp32: a product of unit vectors.
+    """
+    with torch.autocast(device_type=target.device.type, enabled=False):
+        t = nn.functional.normalize(target.float(), dim=1, eps=1e-6)
+        s = nn.functional.pad(nn.functional.normalize(source.float(), dim=1, eps=1e-6), (radius,) * 4)
+        h, w = t.shape[-2:]
+        k = 2 * radius + 1
+        return torch.stack([(t * s[:, :, i:i + h, j:j + w]).sum(1) for i in range(k) for j in range(k)], dim=1)
+
+
+class RunningStandardize(nn.Module):
+    """x [B, *shape] -> (x - mean) / std per element of ``shape``, with running statistics over the
+    training batches (the mean of the first ``1/momentum`` batches, then an exponential average), used
+    in train and eval mode alike and never differentiated: unlike BatchNorm it works at batch size 1,
+    and a prediction does not depend on the other samples of its batch.  A training batch updates the
+    statistics before it is standardised, so the n-th sample lies within sqrt(n-1) standard
+    deviations (about sqrt(1/momentum) later): no blow-up while the variance rests on few samples."""
+
+    def __init__(self, shape: Sequence[int], momentum: float = 0.01, eps: float = 1e-6):
+        super().__init__()
+        self.momentum, self.eps = float(momentum), float(eps)
+        self.register_buffer("mean", torch.zeros(*shape))
+        self.register_buffer("var", torch.ones(*shape))
+        self.register_buffer("count", torch.zeros((), dtype=torch.long))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training:
+            with torch.no_grad():
+                m = max(self.momentum, 1.0 / float(self.count + 1))
+                d = x.detach().float()
+                batch_mean, batch_sq = d.mean(0), (d * d).mean(0)
+                second = self.var + self.mean ** 2
+                self.mean.mul_(1 - m).add_(m * batch_mean)
+                self.var.copy_(((1 - m) * second + m * batch_sq - self.mean ** 2).clamp_min(0))
+                self.count += 1
+        return (x - self.mean) / (self.var + self.eps).sqrt()
+
+
 def extrinsics_code(E: torch.Tensor) -> torch.Tensor:
     """E [B,N,4,4] = T_ego_cam -> [B,N,12]: its top three rows (rotation, and translation in metres)."""
     return E[..., :3, :].reshape(*E.shape[:-2], 12)
@@ -62,7 +115,8 @@ def extrinsics_code(E: torch.Tensor) -> torch.Tensor:
 class PoseNet(nn.Module):
     def __init__(self, level_channels: Sequence[int], depth_feature_channels: Sequence[int] | None,
                  num_frames: int, pose_channels: int = 64, hidden: int = 256, max_rotation: float = 0.1,
-                 max_translation: float = 4.0, pose_input: str = "features"):
+                 max_translation: float = 4.0, pose_input: str = "features", correlation_radius: int = 0,
+                 num_cameras: int = 6):
         super().__init__()
         L = len(level_channels)
         if num_frames != 2:
@@ -74,6 +128,9 @@ class PoseNet(nn.Module):
         self.max_rotation = float(max_rotation)
         self.max_translation = float(max_translation)
         self.num_frames = num_frames
+        if correlation_radius < 0 or (correlation_radius and pose_input != "features"):
+            raise ValueError("PoseNet: correlation_radius must be >= 0, and > 0 only with pose_input='features'")
+        self.correlation_radius = int(correlation_radius)
         P = pose_channels
         if pose_input == "features":
             if self.use_depth:
@@ -91,11 +148,24 @@ class PoseNet(nn.Module):
                                         nn.Conv2d(chans[-1], L * P, 1))
             width = L * P
         self.camera_code = nn.Linear(12, width)
+        if self.correlation_radius:
+            # camera n's cost-volume profile [L·K²] -> hidden by its own linear map (W_n, b_n)
+            k2 = len(level_channels) * (2 * self.correlation_radius + 1) ** 2
+            self.flow_weight = nn.Parameter(torch.randn(num_cameras, k2, hidden) * (2.0 / k2) ** 0.5)
+            self.flow_bias = nn.Parameter(torch.zeros(num_cameras, hidden))
+            # measured: a profile varies from pair to pair by a small fraction of its level, which
+            # left the head's output nearly constant (2 cm spread against the truth's 75) though it
+            # correlated with the true motion (r = 0.9); standardised over the training pairs, a
+            # linear map of it predicts held-out motion at half the constant-mean error.
+            self.flow_norm = RunningStandardize((num_cameras, k2))
         self.decoder = nn.Sequential(_conv(width, hidden, 1), _conv(hidden, hidden), _conv(hidden, hidden))
         # LayerNorm first: the rig feature's scale varies by orders of magnitude (measured: ~1e4 in eval mode
         # at initialisation, before BatchNorm has statistics), which would saturate the tanh bounds.
-        self.head = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
-                                  nn.Linear(hidden, 6))
+        # With the cost volumes (correlation_radius > 0) their rig feature joins after the LayerNorm,
+        # beside the normalised decoder feature: measured, summed into it their per-pair variation
+        # was a few per cent of the LayerNorm's scale and the head's output barely varied.
+        self.head = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden * (2 if self.correlation_radius else 1), hidden),
+                                  nn.ReLU(inplace=True), nn.Linear(hidden, 6))
         # He initialisation for the ReLU stacks: with PyTorch's default init the activations shrank
         # ~3x per layer (measured), so one optimiser step barely moved the prediction.
         for m in self.modules():
@@ -118,13 +188,33 @@ class PoseNet(nn.Module):
         if self.use_depth and depth_features is None:
             raise ValueError("PoseNet: built with depth features (DM on) but none were given")
         parts = []
-        for l, f in enumerate(sts_features):
-            if self.use_depth:
-                f = f * self.align[l](depth_features[l])
+        for l, sts in enumerate(sts_features):
+            f = sts * self.align[l](depth_features[l]) if self.use_depth else sts
             h, w = f.shape[-2:]
             pair = f.reshape(B, G, N, -1, h, w).transpose(1, 2).reshape(B * N, -1, h, w)  # frames stacked
             parts.append(self.convs_d[l](pair))
         return torch.cat(parts, dim=1)
+
+    def correlation_profiles(self, sts_features: list[torch.Tensor], B: int, N: int) -> torch.Tensor:
+        """Each camera's cost volume (target against source, ``local_correlation``) at every level,
+        averaged over the grid and standardised over its (2r+1)^2 displacements (its shape, where
+        the match is, is what carries the motion; its level does not): [B, N, L·(2r+1)^2]
+        (level-major), fp32."""
+        G, r = self.num_frames, self.correlation_radius
+        out = []
+        for f in sts_features:
+            h, w = f.shape[-2:]
+            frames = f.reshape(B, G, N, -1, h, w)
+            corr = local_correlation(frames[:, 0].reshape(B * N, -1, h, w), frames[:, 1].reshape(B * N, -1, h, w), r)
+            profile = corr.mean(dim=(2, 3))
+            out.append(nn.functional.layer_norm(profile, profile.shape[-1:]).reshape(B, N, -1))
+        return torch.cat(out, dim=-1)
+
+    def flow_profile(self, sts_features: list[torch.Tensor], B: int, N: int) -> torch.Tensor:
+        """[B, N, hidden]: camera n's correlation profile through its own linear map."""
+        c = self.flow_norm(self.correlation_profiles(sts_features, B, N))
+        with torch.autocast(device_type=c.device.type, enabled=False):
+            return torch.einsum("bnk,nkh->bnh", c, self.flow_weight.float()) + self.flow_bias.float()
 
     def forward(self, sts_features: list[torch.Tensor] | None, depth_features: list[torch.Tensor] | None,
                 E: torch.Tensor, image_hw: tuple[int, int], images: torch.Tensor | None = None
@@ -143,7 +233,12 @@ class PoseNet(nn.Module):
         rig = per_camera.mean(dim=1)  # [B, hidden]: every camera counts, none is picked
         # The 6-number head and the bounds in fp32 even under autocast (bf16 rounds to ~0.4 %).
         with torch.autocast(device_type=rig.device.type, enabled=False):
-            out = self.head(rig.float())
+            x = self.head[0](rig.float())
+            if self.correlation_radius:
+                if self.flow_weight.shape[0] != N:
+                    raise ValueError(f"PoseNet: built for {self.flow_weight.shape[0]} cameras' cost volumes, got {N}")
+                x = torch.cat([x, self.flow_profile(sts_features, B, N).mean(dim=1)], dim=1)  # every camera counts
+            out = self.head[1:](x)
             axisangle = self.max_rotation * torch.tanh(out[:, :3])
             translation = self.max_translation * torch.tanh(out[:, 3:])
         return axisangle, translation

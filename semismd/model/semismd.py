@@ -132,6 +132,12 @@ class ModelConfig:
     (Monodepth2's pose input), with the same camera-aware decoder and one ego motion."""
     pose_channels: int = 64
     """P: channels per level after Convs_d in the pose net."""
+    pose_correlation_radius: int = 0
+    """r > 0: an OPTION THAT CHANGES THE METHOD: the pose net also compares the two frames
+    explicitly: at every level, the cosine similarity of each target STST cell with the source
+    cells within r cells of it (FlowNetC's cost volume, (2r+1)^2 values per cell), averaged over
+    the grid, goes through a linear map of its camera into that camera's pose feature.  0: the
+    paper's form (the frames only concatenated).  Only with pose_input='features'."""
 
     def __post_init__(self):
         def bad(name, why):
@@ -181,6 +187,11 @@ class ModelConfig:
                 bad(name, "must be a number > 0")
         if self.pose_input not in POSE_INPUTS:
             bad("pose_input", f"must be one of {POSE_INPUTS}")
+        v = self.pose_correlation_radius
+        if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+            bad("pose_correlation_radius", "must be an integer >= 0 (0 = off)")
+        if v and self.pose_input != "features":
+            bad("pose_correlation_radius", "compares feature grids: only with pose_input='features'")
         if self.init_depth is not None and not (self.min_depth < self.init_depth < self.max_depth):
             bad("init_depth", f"must lie strictly between min_depth and max_depth, got {self.init_depth}")
 
@@ -237,7 +248,8 @@ class SemiSMD(nn.Module):
         self.pose = PoseNet(chans, self.depth_decoder.level_feature_channels if cfg.use_depth_in_pose else None,
                             num_frames=cfg.num_frames, pose_channels=cfg.pose_channels,
                             max_rotation=cfg.pose_max_rotation, max_translation=cfg.pose_max_translation,
-                            pose_input=cfg.pose_input)
+                            pose_input=cfg.pose_input, correlation_radius=cfg.pose_correlation_radius,
+                            num_cameras=cfg.num_cameras)
 
     def sam_features(self, images: torch.Tensor) -> torch.Tensor:
         """images [M,3,H,W] RGB in [0,1] -> frozen semantic features [M,256,g,g] (g = 64 for
