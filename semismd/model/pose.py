@@ -197,8 +197,8 @@ class PoseNet(nn.Module):
 
     def correlation_profiles(self, sts_features: list[torch.Tensor], B: int, N: int) -> torch.Tensor:
         """Each camera's cost volume (target against source, ``local_correlation``) at every level,
-        averaged over the grid and standardised over its (2r+1)^2 displacements (its shape, where
-        the match is, is what carries the motion; its level does not): [B, N, L·(2r+1)^2]
+        averaged over the grid and layer-normalised over its (2r+1)^2 displacements (its shape,
+        where the match is, carries the motion; its level does not): [B, N, L·(2r+1)^2]
         (level-major), fp32."""
         G, r = self.num_frames, self.correlation_radius
         out = []
