@@ -14,7 +14,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from pipeline.bench.learning import VARIANTS, main, read_points, table, variant_overrides  # noqa: E402,F401
+from pipeline.bench.learning import main  # noqa: E402
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -176,7 +176,7 @@ def test_compare_runs_bad_input_exits_2_and_writes_nothing(store, tmp_path, caps
     out = tmp_path / "r"
     base = ["--out", str(out), "--tracking-uri", store["uri"], "--no-mlflow-log"]
     cases = [
-        (["--experiment", "nope"], f"no MLflow experiment 'nope'"),
+        (["--experiment", "nope"], "no MLflow experiment 'nope'"),
         (["--experiment", EXP, "--runs", "A", "Z"], "no training run named 'Z'"),
         (["--experiment", EXP, "--filter", "params.x ==== 1"], "--filter"),
         (["--experiment", EXP, "--benchmark", str(tmp_path / "none.json")], "--benchmark"),

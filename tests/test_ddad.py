@@ -247,7 +247,7 @@ def test_missing_image_mid_build_names_the_file_and_keeps_the_written_shards(tmp
     assert [s["name"] for s in manifest["shards"]] == ["shard-000000.tar", "shard-000001.tar"]
     assert not manifest["complete"]
     report = verify(out)
-    assert report.samples == 2 and report.problems == [f"manifest.json: incomplete build, 2 of 3 shards"]
+    assert report.samples == 2 and report.problems == ["manifest.json: incomplete build, 2 of 3 shards"]
 
 
 def test_missing_lidar_file_names_the_file(tmp_path):

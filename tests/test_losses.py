@@ -645,7 +645,7 @@ def test_semantic_loss_against_its_form_before_issue_14():
 
     batch, dense, _, T_cam = _synthetic_batch(B=1, H=96, W=160)
     enc = TinySemanticEncoder()
-    N, H, W = 6, 96, 160
+    N = 6
     tgt, src = batch["images"][0, 0], batch["images"][0, 1]
     notsky = 1 - batch["sky"][0]
     d = (dense[0, 0] * 1.2).requires_grad_(True)

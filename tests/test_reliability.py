@@ -13,7 +13,6 @@ micro-batch per step): it writes ``<marker>.<i>`` with its PID and waits for ``<
 """
 from __future__ import annotations
 
-import json
 import os
 import signal
 import socket

@@ -55,9 +55,6 @@ from typing import Any
 from pipeline.fileio import write_atomic
 from pipeline.train.errors import TrackingError
 
-# The pictures moved to pipeline/vis.py (one module for the trainer, evaluate, infer and
-# compare_runs); re-exported here for code that imported them from this module.
-from pipeline.vis import colorize_depth, colorize_error, depth_mosaic, write_png  # noqa: F401
 
 MLFLOW_STATUSES = ("FINISHED", "FAILED", "KILLED")
 SPOOL_DIR = "tracking-spool"  # in the run folder
