@@ -25,6 +25,7 @@ def _run(*args, timeout=300):
                           timeout=timeout)
 
 
+@pytest.mark.slow  # four measuring children and a profile (half a minute): CI's slow tier
 def test_quick_run_with_a_baseline_and_a_profile(tmp_path):
     out = tmp_path / "bench.json"
     r = _run("--quick", "--threads", "1", "--profile", "--baseline", f"same={REPO}", "--json", str(out))

@@ -141,6 +141,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # two DeepSpeed processes (about a minute): CI's slow tier
 def test_zero2_two_cpu_processes(tmp_path):
     """ZeRO-2 through deepspeed.initialize on 2 gloo processes, each with its own data.
 

@@ -139,6 +139,7 @@ def _ranks(proc, out):
     return [json.loads(f.read_text()) for f in files]
 
 
+@pytest.mark.slow  # two DDP launches (about a minute): CI's slow tier
 def test_two_process_ddp_run_stopped_by_sigterm_on_one_rank_then_resumed(tmp_path):
     shards = tmp_path / "shards"
     _build(shards, "train", 5)  # 5 shards of 1 sample: 3 vs 2 shards per rank

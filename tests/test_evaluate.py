@@ -281,6 +281,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # an accelerate launch of two processes: CI's slow tier
 def test_evaluate_job_under_two_processes_equals_one(trained, tmp_path):
     one = tmp_path / "one"
     assert _job("evaluate").main(["--run", str(trained["run_dir"]), "--shards", str(trained["shards"]),

@@ -39,6 +39,7 @@ def _cuda_test_names() -> set[str]:
             and n.name.startswith("test_")}
 
 
+@pytest.mark.slow  # the script and a pytest run inside it (half a minute): CI's slow tier
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA: the script would run for real")
 def test_without_cuda_it_lists_the_cuda_tests_and_refuses(tmp_path):
     out = tmp_path / "out"

@@ -249,6 +249,7 @@ def test_https_prefix_is_read_with_range_requests(s3, local_set, moto):
         write_shards(RandomPairs(2), http_url, samples_per_shard=1, progress=False)
 
 
+@pytest.mark.slow  # two training runs (half a minute): CI's slow tier
 def test_training_from_an_s3_prefix_equals_training_from_the_local_copy(s3, synthetic_shards, tmp_path):
     """`--shards s3://bucket/prefix` holding train/ and val/: the trainer reads the manifests, checks the
     image size from the first shard and streams the epoch from the bucket; with the same seed the losses
