@@ -100,8 +100,8 @@ def test_the_pose_net_with_cost_volumes_beats_the_mean_motion_on_held_out_worlds
     read through another camera's map, or the running statistics frozen at their start.
     Measured (2 threads, 3.5-6 min): validation 103.3 (no motion) -> 49.3 / 40.6 / 36.5 / 37.9 / 33.4 / 32.5 cm
     at steps 50 ... 300 against the mean predictor's 42.4: steps 200-300 average 34.6, 0.82x
-    (2026-12-20); the same code on 2026-12-21: 50.6 / 39.1 / 54.8 / 44.5 / 37.3 / 34.5, 0.92x (the
-    trajectory is not bit-for-bit repeatable from run to run, so the bound is the predictor itself,
+    (2026-12-20); the same code on 2026-12-21, twice: 50.6 / 39.1 / 54.8 / 44.5 / 37.3 / 34.5, 0.92x (the
+    trajectory repeats on one machine, not from machine to machine, so the bound is the predictor itself,
     not 0.9x of it).  Failing forms: the paper's form in the same run scored 66.1 / 42.7 / 42.1 over
     steps 200-300 (1.19x); the profiles left unstandardised (flow_norm bypassed) 67.2 / 50.9 / 50.4
     (1.33x)."""
