@@ -40,7 +40,7 @@ from typing import Callable, Mapping
 import torch
 import torch.nn.functional as F
 
-from semismd.geometry import inverse_warp
+from semismd.geometry import camera_motion_from_ego, inverse_warp
 
 __all__ = [
     "ssim",
@@ -56,6 +56,7 @@ __all__ = [
     "balance_losses",
     "LossConfig",
     "SemiSMDLoss",
+    "odometry_camera_motion",
     "LOSS_NAMES",
 ]
 
@@ -496,6 +497,7 @@ def semantic_feature_loss(f_tgt: torch.Tensor, f_src: torch.Tensor, tgt_depth: t
 
 
 SEMANTIC_SOURCES = ("image", "features")
+MOTION_SOURCES = ("predicted", "odometry")
 
 
 def balance_losses(losses: Mapping[str, torch.Tensor], weights: Mapping[str, float], anchor: str = "depth",
@@ -570,6 +572,13 @@ class LossConfig:
     features (computed by the forward anyway) warped into the target on the SAM grid
     (:func:`semantic_feature_loss`); no SAM run and no backward through it in the loss, but a
     gradient only through where the coarse grid is sampled (12.5 px cells at 800 px)."""
+    motion: str = "predicted"
+    """The motion the photometric terms warp with. 'predicted' (the paper): the pose net's
+    ``outputs["T_cam"]``. 'odometry': AN OPTION THAT CHANGES THE METHOD: the batch's own ego
+    motion, ``inv(T_world_ego[1]) @ T_world_ego[0]``, through each camera's extrinsics; the pose
+    net is then trained by nothing (its output is still logged against the odometry).  For a rig
+    whose odometry is good, and as the learning benchmark's ceiling: the depth the photometric
+    terms give when the motion is right (issue 18)."""
     semantic_every: int = 1
     """Compute the semantic loss on every k-th training step only (step % k == 0; the loss
     needs ``step=``).  1: every step (the paper).  k > 1 is an OPTION THAT CHANGES THE METHOD:
@@ -596,6 +605,8 @@ class LossConfig:
                 raise ValueError(f"LossConfig.{name} must be an int >= {lo}, got {v!r}")
         if self.semantic_source not in SEMANTIC_SOURCES:
             raise ValueError(f"LossConfig.semantic_source must be one of {SEMANTIC_SOURCES}, got {self.semantic_source!r}")
+        if self.motion not in MOTION_SOURCES:
+            raise ValueError(f"LossConfig.motion must be one of {MOTION_SOURCES}, got {self.motion!r}")
         if not isinstance(self.semantic_every, int) or isinstance(self.semantic_every, bool) or self.semantic_every < 1:
             raise ValueError(f"LossConfig.semantic_every must be an int >= 1, got {self.semantic_every!r}")
         if isinstance(self.balance_momentum, bool) or not (0.0 <= self.balance_momentum < 1.0):
@@ -617,6 +628,20 @@ class LossConfig:
 _REQUIRED_BATCH = ("images", "K")
 
 
+def odometry_camera_motion(batch: Mapping) -> torch.Tensor:
+    """The batch's own motion per camera (``loss.motion='odometry'``): T_cam [B,N,4,4] float32,
+    target camera -> source camera, ``inv(E) @ inv(T_world_ego[:,1]) @ T_world_ego[:,0] @ E`` (the
+    inverse in float64: a world pose's translation can be kilometres)."""
+    for k in ("T_world_ego", "E"):
+        if k not in batch:
+            raise KeyError(f"SemiSMDLoss: loss.motion='odometry' needs the batch's {k!r}")
+    T = batch["T_world_ego"].double()
+    if T.dim() != 4 or tuple(T.shape[1:]) != (2, 4, 4):
+        raise ValueError(f"SemiSMDLoss: batch['T_world_ego'] must be [B,2,4,4], got {tuple(T.shape)}")
+    T_src_tgt = torch.linalg.inv(T[:, 1]) @ T[:, 0]
+    return camera_motion_from_ego(T_src_tgt, batch["E"].double()).float()
+
+
 class SemiSMDLoss:
     """The Semi-SMD training loss on the batch and model-output dicts of docs/ARCHITECTURE.md.
 
@@ -626,7 +651,8 @@ class SemiSMDLoss:
       paper's form: every loss is computed on its pyramid of ``num_scales`` levels, see
       :func:`inverse_depth_pyramid` and :func:`reduce_to`) or >= num_scales heads at
       1/2^s (Monodepth2's form: each upsampled to full size);
-      ``outputs["T_cam"]`` [B,N,4,4] target camera -> source camera (f0 -> f1).
+      ``outputs["T_cam"]`` [B,N,4,4] target camera -> source camera (f0 -> f1) (not read with
+      ``motion='odometry'``, which takes it from the batch's ``T_world_ego`` and ``E``).
     * ``batch``: images [B,G,N,3,H,W], K [B,G,N,3,3], depth/prior/sky [B,G,N,1,H,W],
       occ [B,N,1,H,W], has_depth/has_prior/has_sky/has_occ [B] bool, depth_range [B,2].
     * ``outputs["sam"]`` (optional) [B,G,N,C,g,g]: the frozen SAM features the forward computed
@@ -775,8 +801,12 @@ class SemiSMDLoss:
                 semantic_now = False
                 later.append("semantic")
         if enabled["reprojection"] or semantic_now:
-            if "T_cam" not in outputs:
+            if cfg.motion == "odometry":
+                T_cam = odometry_camera_motion(batch)
+            elif "T_cam" not in outputs:
                 raise KeyError("SemiSMDLoss: photometric losses on but outputs have no 'T_cam'")
+            else:
+                T_cam = outputs["T_cam"]
             sam_out = outputs.get("sam")  # [B,G,N,C,g,g] frozen features the forward computed
             if semantic_now and sam_encoder is None and (cfg.semantic_source == "image" or sam_out is None):
                 raise ValueError("SemiSMDLoss: semantic loss is on but no sam_encoder was given "
@@ -788,7 +818,7 @@ class SemiSMDLoss:
             K = batch["K"]
             tgt = images[:, 0].reshape(M, 3, H, W)
             src = images[:, 1].reshape(M, 3, H, W)
-            T = outputs["T_cam"].reshape(M, 4, 4)
+            T = T_cam.reshape(M, 4, 4)
             tgt_preds = [p[:, 0].reshape(M, 1, *p.shape[-2:]) for p in dense]
             n_warp = cfg.num_scales if enabled["reprojection"] else cfg.semantic_scales
             rep, per_scale = reprojection_loss(

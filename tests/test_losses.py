@@ -149,6 +149,32 @@ def test_reprojection_synthetic_world_exact_depth_and_pose():
         assert bad > 1.35 * exact, (float(bad), float(exact))  # measured 1.76x and 1.52x
 
 
+
+def test_odometry_motion_warps_with_the_batch_ego_motion_not_the_pose_net():
+    """``loss.motion='odometry'``: the photometric terms warp with inv(E) @ inv(T_world_ego[1]) @
+    T_world_ego[0] @ E, written here in numpy, whatever the pose net said; 'predicted' (the paper)
+    warps with the pose net's T_cam.  Catches the frames swapped (inv(T0) @ T1), E on the wrong side,
+    or the option not reaching the warp."""
+    batch, dense, _, _ = _synthetic_batch(B=2)
+    Tw, E = batch["T_world_ego"].numpy(), batch["E"].double().numpy()
+    truth = np.stack([[np.linalg.inv(E[b, n]) @ np.linalg.inv(Tw[b, 1]) @ Tw[b, 0] @ E[b, n] for n in range(6)]
+                      for b in range(2)])
+    np.testing.assert_allclose(L.odometry_camera_motion(batch).double().numpy(), truth, atol=1e-5)
+    wrong = geo.camera_motion_from_ego(  # 0.5 m off sideways: what a pose net gets wrong
+        geo.pose_vec_to_mat(torch.zeros(2, 3), torch.tensor([[0.0, 0.5, 0.0]] * 2)), batch["E"])
+    only = dict(use_depth=False, use_curvature=False, use_semantic=False, balance=False)
+    odo = L.SemiSMDLoss(L.LossConfig(**only, motion="odometry"))
+    pred = L.SemiSMDLoss(L.LossConfig(**only))
+    at_truth = float(pred(_outputs(dense, torch.from_numpy(truth).float()), batch)[1]["reprojection"])
+    at_wrong = float(pred(_outputs(dense, wrong), batch)[1]["reprojection"])
+    assert at_wrong > 1.3 * at_truth
+    assert float(odo(_outputs(dense, wrong), batch)[1]["reprojection"]) == pytest.approx(at_truth, rel=1e-5)
+    with pytest.raises(KeyError, match="T_world_ego"):
+        odo(_outputs(dense, wrong), {k: v for k, v in batch.items() if k != "T_world_ego"})
+    with pytest.raises(ValueError, match="motion"):
+        L.LossConfig(motion="gps")
+
+
 # ---------------------------------------------------------------------------------- curvature
 def test_curvature_operator_closed_form():
     # x(y,u) = (y+u)^2: along the diagonal s = y+u steps by 2t, so C_t = 2 (2t)^2 = 8 t^2 everywhere

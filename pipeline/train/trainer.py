@@ -182,9 +182,10 @@ def make_accelerator(cfg: TrainConfig):
         cpu=cpu,
         mixed_precision=_mixed_precision(cfg, cpu),
         gradient_accumulation_steps=cfg.train.grad_accum_steps,
-        # Without a photometric loss nothing trains the pose net: DDP must then be told its parameters go unused.
+        # Without a photometric loss, or with the odometry's motion in it, nothing trains the pose net: DDP
+        # must then be told its parameters go unused.
         kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=cfg.train.find_unused_parameters or not (
-            cfg.loss.use_reprojection or cfg.loss.use_semantic))],
+            cfg.loss.use_reprojection or cfg.loss.use_semantic) or cfg.loss.motion == "odometry")],
         step_scheduler_with_optimizer=False,
         # torch.compile through accelerate (after the DDP wrap, as accelerate orders it); "no" is explicit
         # so that a launch config's dynamo setting cannot switch it on behind the training config's back
