@@ -27,9 +27,10 @@ SCENES, FRAMES = 2, 8  # 16 training pairs
 # The pose net alone (the rest of the model frozen at its initialisation: no backward beyond the pose
 # net, ~0.9 s a step here), batch 2, lr 5e-4, evaluated every 25 steps on all 16 training pairs.
 # Measured (2 threads): 111.0 (no motion) -> 53.6 / 36.0 / 37.4 / 31.7 cm at steps 25 / 50 / 75 / 100
-# (then 45.2 / 32.2 at 125 / 150) against 46.8 for the mean motion: the mean of steps 50-100 is 0.75x
-# the mean predictor's; the bound leaves a margin for the evaluations' swing (+-7 cm).
-STEPS, EVAL_EVERY, BATCH, LR, TRAINABLE = 100, 25, 2, 5e-4, "pose"
+# (then 45.2 / 32.2 at 125 / 150) against 46.8 for the mean motion: the mean of steps 50-75 is 0.78x
+# the mean predictor's (of 50-100 0.75x; the test stops at 75 to keep the default suite short); the
+# bound leaves a margin for the evaluations' swing (+-7 cm).
+STEPS, EVAL_EVERY, BATCH, LR, TRAINABLE = 75, 25, 2, 5e-4, "pose"
 LATE_FROM, FACTOR = 50, 0.9
 
 
