@@ -31,6 +31,7 @@ __all__ = [
     "compose_se3",
     "transform_points",
     "camera_motion_from_ego",
+    "odometry_motion",
     "ego_motion_from_camera",
     "pixel_grid",
     "normalize_pixels",
@@ -174,6 +175,16 @@ def transform_points(T_a_b: torch.Tensor, points_b: torch.Tensor) -> torch.Tenso
     if points_b.shape[-2] != 3:
         raise ValueError(f"transform_points: points must be [B, 3, M], got {tuple(points_b.shape)}")
     return T_a_b[..., :3, :3] @ points_b + T_a_b[..., :3, 3:]
+
+
+def odometry_motion(T_world_ego: torch.Tensor) -> torch.Tensor:
+    """The ego motion a frame pair's odometry records: T_world_ego [B,2,4,4] (target frame 0, source
+    frame 1) -> T_src_tgt [B,4,4] float64 = inv(T_world_ego[:,1]) @ T_world_ego[:,0] (target ego ->
+    source ego).  In float64: a world pose's translation can be kilometres."""
+    if T_world_ego.dim() != 4 or tuple(T_world_ego.shape[1:]) != (2, 4, 4):
+        raise ValueError(f"odometry_motion: T_world_ego must be [B,2,4,4], got {tuple(T_world_ego.shape)}")
+    T = T_world_ego.double()
+    return torch.linalg.inv(T[:, 1]) @ T[:, 0]
 
 
 def camera_motion_from_ego(T_src_tgt: torch.Tensor, E: torch.Tensor) -> torch.Tensor:

@@ -40,7 +40,7 @@ from typing import Callable, Mapping
 import torch
 import torch.nn.functional as F
 
-from semismd.geometry import camera_motion_from_ego, inverse_warp
+from semismd.geometry import camera_motion_from_ego, inverse_warp, odometry_motion
 
 __all__ = [
     "ssim",
@@ -630,16 +630,11 @@ _REQUIRED_BATCH = ("images", "K")
 
 def odometry_camera_motion(batch: Mapping) -> torch.Tensor:
     """The batch's own motion per camera (``loss.motion='odometry'``): T_cam [B,N,4,4] float32,
-    target camera -> source camera, ``inv(E) @ inv(T_world_ego[:,1]) @ T_world_ego[:,0] @ E`` (the
-    inverse in float64: a world pose's translation can be kilometres)."""
+    target camera -> source camera, ``inv(E) @ odometry_motion(T_world_ego) @ E`` (in float64)."""
     for k in ("T_world_ego", "E"):
         if k not in batch:
             raise KeyError(f"SemiSMDLoss: loss.motion='odometry' needs the batch's {k!r}")
-    T = batch["T_world_ego"].double()
-    if T.dim() != 4 or tuple(T.shape[1:]) != (2, 4, 4):
-        raise ValueError(f"SemiSMDLoss: batch['T_world_ego'] must be [B,2,4,4], got {tuple(T.shape)}")
-    T_src_tgt = torch.linalg.inv(T[:, 1]) @ T[:, 0]
-    return camera_motion_from_ego(T_src_tgt, batch["E"].double()).float()
+    return camera_motion_from_ego(odometry_motion(batch["T_world_ego"]), batch["E"].double()).float()
 
 
 class SemiSMDLoss:

@@ -149,7 +149,6 @@ def test_reprojection_synthetic_world_exact_depth_and_pose():
         assert bad > 1.35 * exact, (float(bad), float(exact))  # measured 1.76x and 1.52x
 
 
-
 def test_odometry_motion_warps_with_the_batch_ego_motion_not_the_pose_net():
     """``loss.motion='odometry'``: the photometric terms warp with inv(E) @ inv(T_world_ego[1]) @
     T_world_ego[0] @ E, written here in numpy, whatever the pose net said; 'predicted' (the paper)

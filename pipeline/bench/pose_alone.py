@@ -30,7 +30,7 @@ import torch
 
 from pipeline.loader import collate
 from pipeline.sources.synthetic import SyntheticWorld
-from semismd.geometry import matrix_to_axis_angle, pose_vec_to_mat
+from semismd.geometry import matrix_to_axis_angle, odometry_motion, pose_vec_to_mat
 from semismd.losses import SemiSMDLoss, LossConfig
 from semismd.metrics import pose_errors
 from semismd.model import ModelConfig, SemiSMD
@@ -67,9 +67,8 @@ def render_pairs(scenes: int, frames: int, h: int, w: int, seed: int, split: str
 
 
 def true_motion(batch: dict) -> torch.Tensor:
-    """T_src_tgt [B,4,4] float64 from the batch's odometry: inv(T_world_ego[:,1]) @ T_world_ego[:,0]."""
-    T = batch["T_world_ego"].double()
-    return torch.linalg.inv(T[:, 1]) @ T[:, 0]
+    """T_src_tgt [B,4,4] float64 from the batch's odometry (``odometry_motion``)."""
+    return odometry_motion(batch["T_world_ego"])
 
 
 def exact_depth(batch: dict, max_depth: float) -> torch.Tensor:

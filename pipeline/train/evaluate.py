@@ -47,6 +47,7 @@ import torch
 from pipeline.loader import batch_to_device
 from pipeline.fileio import write_atomic
 from pipeline.vis import depth_mosaic, write_png
+from semismd.geometry import odometry_motion
 from semismd.metrics import DEPTH_METRICS, POSE_METRICS, DepthMetricAccumulator
 
 PREFIX = "val"
@@ -407,8 +408,7 @@ def evaluate(model: torch.nn.Module, loader, accelerator, spec: EvalSpec, *, ste
                 for acc in dense_accs:
                     acc.update(pred_c, dense_c, depth_range=dr, has_depth=has_dense)
                 dense_seen += int(has_dense.sum())
-            T = batch["T_world_ego"].double()
-            pose.update_pose(T_pred.double().cpu(), (torch.linalg.inv(T[:, 1]) @ T[:, 0]).cpu())
+            pose.update_pose(T_pred.double().cpu(), odometry_motion(batch["T_world_ego"]).cpu())
             seen += pred.shape[0]
             dmax_hi, dmax_lo = max(dmax_hi, float(dr[:, 1].max())), min(dmax_lo, float(dr[:, 1].min()))
             size = tuple(pred.shape[-2:])

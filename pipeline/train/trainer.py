@@ -68,6 +68,7 @@ from pipeline.train.run_folder import RunPlan, plan_run, write_record
 from pipeline.train.schedule import build_schedule, set_lr
 from pipeline.train.tracking import Tracker, local_artifact_root, resolve_tracking_uri
 from pipeline.writer import ManifestError, read_manifest, split_member_name
+from semismd.geometry import odometry_motion
 from semismd.losses import LOSS_NAMES, SemiSMDLoss
 from semismd.metrics import pose_errors
 from semismd.model import SemiSMD, image_size_problem
@@ -518,8 +519,7 @@ def _pose_terms(outputs: dict, batch: dict) -> dict:
     T_pred = outputs.get("T_src_tgt")
     if T_pred is None:
         return {}
-    T = batch["T_world_ego"].double()
-    err = pose_errors(T_pred.detach().double(), torch.linalg.inv(T[:, 1]) @ T[:, 0])
+    err = pose_errors(T_pred.detach().double(), odometry_motion(batch["T_world_ego"]))
     return {k: err[k.split("/")[1]].mean() for k in POSE_KEYS}
 
 
