@@ -7,9 +7,9 @@ session, the server as its own process group, real signals, psutil for the proce
 by what a reader sees afterwards: the exit code and the time it took, the processes left, the run
 folder, and the MLflow store read back with mlflow's own client.
 
-The wrapper parks a training process at known points (loss call k = step k in progress, one
-micro-batch per step): it writes ``<marker>.<i>`` with its PID and waits for ``<marker>.<i>.release``.
-``RAISE_AT=k`` makes loss call k raise (an arbitrary failure inside the loop).  Nothing else is patched.
+The training jobs are launched by tests/train_jobs.py, whose wrapper parks a process at known points
+(loss call k = step k in progress, one micro-batch per step) until the test releases it, or makes
+loss call k raise (an arbitrary failure inside the loop).  Nothing else is patched.
 """
 from __future__ import annotations
 
@@ -25,68 +25,24 @@ from pathlib import Path
 
 import psutil
 import pytest
+from train_jobs import STARTED, TrainJob, job_env, kill_started, process_tree
 
 REPO = Path(__file__).resolve().parents[1]
 MLFLOW = Path(sys.executable).with_name("mlflow")
 
-_WRAPPER = textwrap.dedent(r'''
-    import os, runpy, sys, time
-    from pathlib import Path
-    import torch
-    torch.set_num_threads(1)
-    from pipeline.train import trainer as tr
-
-    if os.environ.get("FSIZE_LIMIT"):  # a size-limited file: a write past it fails with EFBIG
-        import resource, signal
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        limit = int(os.environ["FSIZE_LIMIT"])
-        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-    park_at = [int(k) for k in os.environ.get("PARK_AT", "").split(",") if k]
-    raise_at = int(os.environ.get("RAISE_AT", "-1"))
-    if park_at or raise_at >= 0:
-        marker = os.environ.get("PARK_MARKER", "")
-        real = tr.SemiSMDLoss.__call__
-        calls = [0]
-
-        def parked(self, outputs, batch, sam_encoder=None, **kw):
-            k = calls[0]
-            if k in park_at:
-                i = park_at.index(k)
-                Path(f"{marker}.{i}.tmp").write_text(str(os.getpid()))
-                os.replace(f"{marker}.{i}.tmp", f"{marker}.{i}")  # whole, never empty, when the test sees it
-                while not Path(f"{marker}.{i}.release").exists():
-                    time.sleep(0.02)
-            if k == raise_at:
-                raise RuntimeError(f"injected failure at loss call {k}")
-            calls[0] += 1
-            return real(self, outputs, batch, sam_encoder, **kw)
-
-        tr.SemiSMDLoss.__call__ = parked
-    sys.argv = sys.argv[1:]
-    runpy.run_path(sys.argv[0], run_name="__main__")  # the job script itself
-''')
-
-_STARTED: list[subprocess.Popen] = []
-
-
 @pytest.fixture(autouse=True)
 def _no_process_outlives_its_test():
     yield
-    while _STARTED:
-        proc = _STARTED.pop()
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=60)
+    kill_started()
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory, synthetic_shards):
-    """Shards (the conftest's 6 samples as train/ and val/) and the wrapper script."""
+    """Shards (the conftest's 6 samples as train/ and val/); the first launch writes the wrapper there."""
     root = tmp_path_factory.mktemp("reliability")
     (root / "shards").mkdir()
     (root / "shards" / "train").symlink_to(synthetic_shards)
     (root / "shards" / "val").symlink_to(synthetic_shards)
-    (root / "wrapper.py").write_text(_WRAPPER)
     return root
 
 
@@ -94,12 +50,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _env(**extra) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("ACCELERATE_", "MLFLOW_"))}
-    env.update(PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", **extra)
-    return env
 
 
 class Server:
@@ -118,8 +68,8 @@ class Server:
             [str(MLFLOW), "server", "--backend-store-uri", f"sqlite:///{self.folder / 'mlflow.db'}",
              "--artifacts-destination", str(self.folder / "artifacts"), "--host", "127.0.0.1",
              "--port", str(self.port), "--workers", "1"],
-            cwd=self.folder, env=_env(), stdout=log, stderr=log, start_new_session=True)
-        _STARTED.append(self.proc)
+            cwd=self.folder, env=job_env(), stdout=log, stderr=log, start_new_session=True)
+        STARTED.append(self.proc)
         t0 = time.monotonic()  # a start-up deadline, generous for a loaded machine
         while True:
             try:
@@ -137,68 +87,18 @@ class Server:
         self.proc.wait(timeout=60)
 
 
-class Job:
-    """One launch of jobs/train_synthetic.py through the wrapper, in its own session."""
-
-    def __init__(self, world, tmp_path, run, uri, *extra, park_at=(), raise_at=None, name="job", runs_dir=None,
-                 fsize_limit=None):
-        self.marker = tmp_path / f"{name}.parked"
-        self.out, self.err = tmp_path / f"{name}.out", tmp_path / f"{name}.err"
-        env = _env(MLFLOW_TRACKING_URI=uri, PARK_MARKER=str(self.marker), PARK_AT=",".join(map(str, park_at)))
-        if raise_at is not None:
-            env["RAISE_AT"] = str(raise_at)
-        if fsize_limit is not None:
-            env["FSIZE_LIMIT"] = str(fsize_limit)
-        args = ["--shards", str(world / "shards"), "--run", run, "--runs_dir", str(runs_dir or tmp_path / "runs"),
-                "--resume", "auto", "--data.num_workers", "1", "--data.shuffle_buffer", "0",
-                "--set", "model.use_sam=false", "--set", "loss.use_semantic=false", "--train.progress_bar", "false",
-                "--train.epochs", "2", "--schedule.warmup_epochs", "0", "--train.log_every", "1",
-                "--eval.every_steps", "0", "--eval.at_end", "false", "--checkpoint.every_steps", "2",
-                "--tracking.experiment", f"reliability-{tmp_path.name}", *extra]
-        with open(self.out, "w") as out, open(self.err, "w") as err:
-            self.proc = subprocess.Popen([sys.executable, str(world / "wrapper.py"),
-                                          str(REPO / "jobs" / "train_synthetic.py"), *args],
-                                         cwd=tmp_path, env=env, stdout=out, stderr=err, start_new_session=True)
-        _STARTED.append(self.proc)
-
-    def output(self) -> str:
-        return f"--- stdout\n{self.out.read_text()[-4000:]}\n--- stderr\n{self.err.read_text()[-6000:]}"
-
-    def parked(self, i=0, timeout=600) -> int:
-        marker = Path(f"{self.marker}.{i}")
-        t0 = time.monotonic()
-        while not marker.exists():
-            if self.proc.poll() is not None:
-                pytest.fail(f"the job ended (rc {self.proc.returncode}) before parking ({i})\n{self.output()}")
-            if time.monotonic() - t0 > timeout:
-                pytest.fail(f"the job did not park ({i}) within {timeout} s\n{self.output()}")
-            time.sleep(0.05)
-        return int(marker.read_text())
-
-    def release(self, i=0) -> None:
-        Path(f"{self.marker}.{i}.release").write_text("")
-
-    def wait(self, timeout) -> tuple[int, float]:
-        """(exit code, seconds it took); fails the test if the process has not ended within ``timeout``."""
-        t0 = time.monotonic()
-        try:
-            rc = self.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            tree = [f"{p.pid} {p.name()} {p.status()}" for p in _tree(self.proc.pid)]
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            pytest.fail(f"the job did not end within {timeout} s (processes: {tree})\n{self.output()}")
-        return rc, time.monotonic() - t0
-
-    def children(self) -> list[psutil.Process]:
-        return psutil.Process(self.proc.pid).children(recursive=True)
-
-
-def _tree(pid: int) -> list[psutil.Process]:
-    try:
-        p = psutil.Process(pid)
-        return [p, *p.children(recursive=True)]
-    except psutil.NoSuchProcess:
-        return []
+def launch(world, tmp_path, run, uri, *extra, park_at=(), raise_at=None, name="job", runs_dir=None,
+           fsize_limit=None) -> TrainJob:
+    """jobs/train_synthetic.py on the 6 samples, two epochs, a checkpoint every 2 steps, no evaluation,
+    one DataLoader worker; logged to ``uri``."""
+    args = ["--shards", str(world / "shards"), "--run", run, "--runs_dir", str(runs_dir or tmp_path / "runs"),
+            "--resume", "auto", "--data.num_workers", "1", "--data.shuffle_buffer", "0",
+            "--set", "model.use_sam=false", "--set", "loss.use_semantic=false", "--train.progress_bar", "false",
+            "--train.epochs", "2", "--schedule.warmup_epochs", "0", "--train.log_every", "1",
+            "--eval.every_steps", "0", "--eval.at_end", "false", "--checkpoint.every_steps", "2",
+            "--tracking.experiment", f"reliability-{tmp_path.name}", *extra]
+    return TrainJob(world / "wrapper.py", tmp_path, args, uri=uri, park_at=park_at, raise_at=raise_at, name=name,
+                    fsize_limit=fsize_limit)
 
 
 def assert_gone(procs: list[psutil.Process], timeout: float = 20) -> None:
@@ -232,7 +132,7 @@ def test_a_failure_inside_the_loop_ends_the_process_and_its_workers_within_secon
     DataLoader worker running: the process exits with code 1 within seconds, no worker left behind,
     the MLflow run FAILED.  (Before the fix: the process sat in waitpid on its worker for ever.)"""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    job = Job(world, tmp_path, "r", uri, "--train.max_steps", "6", park_at=[2], raise_at=3)
+    job = launch(world, tmp_path, "r", uri, "--train.max_steps", "6", park_at=[2], raise_at=3)
     job.parked()
     kids = job.children()
     assert kids, "the job has no DataLoader worker to check"
@@ -257,7 +157,7 @@ def _warnings(job) -> list[str]:
 def test_a_tracking_server_that_cannot_be_reached_at_start_refuses_the_run(world, tmp_path):
     """Item 2: no server at the URI: exit 2 within seconds, one line naming the URI, no step, no run folder."""
     uri = f"http://127.0.0.1:{free_port()}"  # nothing listens there
-    job = Job(world, tmp_path, "r", uri, "--train.max_steps", "2")
+    job = launch(world, tmp_path, "r", uri, "--train.max_steps", "2")
     rc, took = job.wait(timeout=120)
     err = job.err.read_text()
     assert rc == 2, job.output()
@@ -273,7 +173,7 @@ def test_server_killed_mid_run_and_restarted_every_step_logged_once(world, tmp_p
     says so in ONE warning line, exits 0 within the deadline, and MLflow holds train/loss for every
     step 1..10 exactly once (the raw history: no duplicates, no holes), the run FINISHED."""
     server = Server(tmp_path / "server").start()
-    job = Job(world, tmp_path, "r", server.uri, "--train.max_steps", "10", park_at=[3, 6])
+    job = launch(world, tmp_path, "r", server.uri, "--train.max_steps", "10", park_at=[3, 6])
     job.parked(0)  # steps 1..3 done, checkpoint 2 sent, step 4 in progress
     server.kill()
     job.release(0)
@@ -301,7 +201,7 @@ def test_server_away_until_the_end_then_resume_sends_the_spool(world, tmp_path):
     run folder; with the server back, the same command (--resume auto) sends them: every step once,
     the run FINISHED."""
     server = Server(tmp_path / "server").start()
-    a = Job(world, tmp_path, "r", server.uri, "--train.max_steps", "10", park_at=[3], name="a")
+    a = launch(world, tmp_path, "r", server.uri, "--train.max_steps", "10", park_at=[3], name="a")
     a.parked(0)
     kids = a.children()
     server.kill()
@@ -312,7 +212,7 @@ def test_server_away_until_the_end_then_resume_sends_the_spool(world, tmp_path):
     assert "wait in" in a.err.read_text() and "--resume auto sends them" in a.err.read_text(), a.output()
     assert_gone(kids, timeout=5)
     server.start()
-    b = Job(world, tmp_path, "r", server.uri, "--train.max_steps", "10", name="b")
+    b = launch(world, tmp_path, "r", server.uri, "--train.max_steps", "10", name="b")
     assert b.wait(timeout=600)[0] == 0, b.output()
     assert "sent the metrics of 4 checkpoint interval(s)" in b.out.read_text(), b.output()
     [run] = _runs(server.uri, tmp_path)
@@ -327,7 +227,7 @@ def test_run_killed_during_an_outage_resumes_with_every_durable_step_sent_once(w
     --resume auto from step 6: the spool (steps 3..6, whose checkpoints were durable) is sent, steps
     7..10 are trained and logged: every step once."""
     server = Server(tmp_path / "server").start()
-    a = Job(world, tmp_path, "r", server.uri, "--train.max_steps", "10", park_at=[3, 7], name="a")
+    a = launch(world, tmp_path, "r", server.uri, "--train.max_steps", "10", park_at=[3, 7], name="a")
     a.parked(0)
     server.kill()
     a.release(0)
@@ -335,7 +235,7 @@ def test_run_killed_during_an_outage_resumes_with_every_durable_step_sent_once(w
     os.killpg(a.proc.pid, signal.SIGKILL)
     a.proc.wait(timeout=60)
     server.start()
-    b = Job(world, tmp_path, "r", server.uri, "--train.max_steps", "10", name="b")
+    b = launch(world, tmp_path, "r", server.uri, "--train.max_steps", "10", name="b")
     assert b.wait(timeout=600)[0] == 0, b.output()
     out = b.out.read_text()
     assert "resumed from" in out and "step-00000006 at step 6" in out, b.output()
@@ -377,7 +277,7 @@ def small_fs(tmp_path):
         return fs
 
     yield make
-    for proc in _STARTED:  # nothing may hold files there when it is unmounted
+    for proc in STARTED:  # nothing may hold files there when it is unmounted
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     for fs in made:
@@ -407,7 +307,7 @@ def test_disk_too_small_for_the_next_checkpoint_is_refused_before_writing_it(wor
     if not fs.mounted:
         pytest.skip("cannot mount a tmpfs here (not root, or no CAP_SYS_ADMIN): the write-time test covers ENOSPC")
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    job = Job(world, tmp_path, "r", uri, "--train.max_steps", "4", runs_dir=fs.path)
+    job = launch(world, tmp_path, "r", uri, "--train.max_steps", "4", runs_dir=fs.path)
     rc, took = job.wait(timeout=300)
     assert rc == 1, job.output()
     ckpts = fs.path / "synthetic" / "r" / "checkpoints"
@@ -425,7 +325,7 @@ def test_disk_too_small_for_the_next_checkpoint_is_refused_before_writing_it(wor
     [run] = _runs(uri, tmp_path)
     assert run.info.status == "FAILED"
     fs.resize("1200m")
-    again = Job(world, tmp_path, "r", uri, "--train.max_steps", "4", runs_dir=fs.path, name="again")
+    again = launch(world, tmp_path, "r", uri, "--train.max_steps", "4", runs_dir=fs.path, name="again")
     assert again.wait(timeout=300)[0] == 0, again.output()
     assert f"resumed from {ckpts / 'step-00000002'} at step 2" in again.out.read_text()
 
@@ -438,7 +338,7 @@ def test_disk_filling_during_the_first_checkpoint_ends_cleanly(world, tmp_path, 
     fs = small_fs("200m")
     runs, limit = (fs.path, None) if fs.mounted else (tmp_path / "runs", 50 << 20)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    job = Job(world, tmp_path, "r", uri, "--train.max_steps", "2", runs_dir=runs, fsize_limit=limit)
+    job = launch(world, tmp_path, "r", uri, "--train.max_steps", "2", runs_dir=runs, fsize_limit=limit)
     rc, took = job.wait(timeout=300)
     assert rc == 1, job.output()
     ckpts = runs / "synthetic" / "r" / "checkpoints"
@@ -492,12 +392,12 @@ def small_checkpoint(tmp_path_factory):
 def _start(tmp_path, script, *args, park=None) -> tuple[subprocess.Popen, Path]:
     (tmp_path / "jobwrap.py").write_text(_JOB_WRAPPER)
     marker = tmp_path / "parked"
-    env = _env(PARK_MARKER=str(marker), PARK_BATCH=str(-1 if park is None else park),
+    env = job_env(PARK_MARKER=str(marker), PARK_BATCH=str(-1 if park is None else park),
                MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path / 'mlflow.db'}")
     with open(tmp_path / "job.log", "w") as log:
         proc = subprocess.Popen([sys.executable, str(tmp_path / "jobwrap.py"), str(REPO / "jobs" / script), *args],
                                 cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    _STARTED.append(proc)
+    STARTED.append(proc)
     return proc, marker
 
 
@@ -541,7 +441,7 @@ def test_sigterm_to_a_job_leaves_no_child_process(job, world, tmp_path, small_ch
                   proc, "two shard workers building", log)
     else:
         _wait_for(marker.exists, proc, "the park at batch 1", log)
-    kids = _tree(proc.pid)[1:]
+    kids = process_tree(proc.pid)[1:]
     assert kids, "no child process to check"
     os.kill(proc.pid, signal.SIGTERM)
     if job == "train":  # the trainer acts on it at the next step boundary

@@ -3,127 +3,47 @@ jobs/train_synthetic.py, real signals (kill -9, SIGTERM to the process group), a
 launch of the same run.  Judged by what a reader sees afterwards: the run folder, the exit
 code, and the MLflow store read back with mlflow's own client.
 
-A training process is parked at a known point with a wrapper that patches the loss: at
-loss call k (step k in progress, one micro-batch per step) it writes a marker file with its
-PID and waits until the test creates ``<marker>.release``.  Nothing else is patched.
+A training process is parked at a known point by the wrapper of tests/train_jobs.py, which patches
+the loss: at loss call k (step k in progress, one micro-batch per step) it writes a marker file with
+its PID and waits until the test releases it.  Nothing else is patched.
 """
 import json
 import os
 import signal
-import subprocess
-import sys
-import textwrap
 import time
 from pathlib import Path
 
 import pytest
 import torch
-
-REPO = Path(__file__).resolve().parents[1]
-
-_WRAPPER = textwrap.dedent(r'''
-    import os, runpy, sys, time
-    from pathlib import Path
-    import torch
-    torch.set_num_threads(1)
-    from pipeline.train import trainer as tr
-
-    park_at = int(os.environ.get("PARK_AT", "-1"))
-    if park_at >= 0:
-        marker = Path(os.environ["PARK_MARKER"])
-        release = Path(str(marker) + ".release")
-        real = tr.SemiSMDLoss.__call__
-        calls = [0]
-
-        def parked(self, outputs, batch, sam_encoder=None, **kw):
-            if calls[0] == park_at:
-                Path(str(marker) + ".tmp").write_text(str(os.getpid()))
-                os.replace(str(marker) + ".tmp", marker)  # whole, never empty, when the test sees it
-                while not release.exists():
-                    time.sleep(0.02)
-            calls[0] += 1
-            return real(self, outputs, batch, sam_encoder, **kw)
-
-        tr.SemiSMDLoss.__call__ = parked
-    sys.argv = sys.argv[1:]
-    runpy.run_path(sys.argv[0], run_name="__main__")  # the job script itself
-''')
+from train_jobs import TrainJob, kill_started
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory, synthetic_shards):
-    """Shards (the conftest's 6 samples as train/), one MLflow sqlite store, the wrapper script."""
+    """Shards (the conftest's 6 samples as train/), one MLflow sqlite store (the first launch writes the wrapper there)."""
     root = tmp_path_factory.mktemp("faults")
     (root / "shards").mkdir()
     (root / "shards" / "train").symlink_to(synthetic_shards)
-    (root / "wrapper.py").write_text(_WRAPPER)
     return {"root": root, "uri": f"sqlite:///{root / 'mlflow.db'}"}
-
-
-_STARTED: list = []
 
 
 @pytest.fixture(autouse=True)
 def _no_job_outlives_its_test():
     yield
-    while _STARTED:
-        proc = _STARTED.pop()
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=60)
+    kill_started()
 
 
-class Job:
-    """One launch of jobs/train_synthetic.py in its own session (so a signal can go to its process group)."""
-
-    def __init__(self, world, tmp_path, run, *extra, park_at=None, name="job"):
-        self.marker = tmp_path / f"{name}.parked"
-        self.out, self.err = tmp_path / f"{name}.out", tmp_path / f"{name}.err"
-        env = {k: v for k, v in os.environ.items() if not k.startswith(("ACCELERATE_", "MLFLOW_"))}
-        env.update(PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", MLFLOW_TRACKING_URI=world["uri"],
-                   MLFLOW_DISABLE_TELEMETRY="true")
-        if park_at is not None:
-            env.update(PARK_AT=str(park_at), PARK_MARKER=str(self.marker))
-        args = ["--shards", str(world["root"] / "shards"), "--run", run, "--runs_dir", str(tmp_path / "runs"),
-                "--resume", "auto", "--data.num_workers", "0", "--data.shuffle_buffer", "0",
-                "--set", "model.use_sam=false", "--set", "loss.use_semantic=false", "--train.progress_bar", "false",
-                "--train.epochs", "1", "--schedule.warmup_epochs", "0", "--train.log_every", "1",
-                "--eval.every_steps", "0", "--eval.at_end", "false", "--checkpoint.every_steps", "0",
-                "--tracking.experiment", f"faults-{tmp_path.name}", *extra]
-        with open(self.out, "w") as out, open(self.err, "w") as err:
-            self.proc = subprocess.Popen([sys.executable, str(world["root"] / "wrapper.py"),
-                                          str(REPO / "jobs" / "train_synthetic.py"), *args],
-                                         cwd=tmp_path, env=env, stdout=out, stderr=err, start_new_session=True)
-        _STARTED.append(self.proc)
-
-    def output(self) -> str:
-        return f"--- stdout\n{self.out.read_text()[-3000:]}\n--- stderr\n{self.err.read_text()[-5000:]}"
-
-    def parked(self, timeout=600) -> int:  # deadlines against hangs, generous for a loaded machine
-        """Wait until the process is parked; returns its PID."""
-        t0 = time.monotonic()
-        while not self.marker.exists():
-            if self.proc.poll() is not None:
-                pytest.fail(f"the job ended (rc {self.proc.returncode}) before parking\n{self.output()}")
-            if time.monotonic() - t0 > timeout:
-                self.proc.kill()
-                pytest.fail(f"the job did not park within {timeout} s\n{self.output()}")
-            time.sleep(0.05)
-        return int(self.marker.read_text())
-
-    def release(self) -> None:
-        Path(str(self.marker) + ".release").write_text("")
-
-    def wait(self, timeout=600) -> int:
-        try:
-            return self.proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            pytest.fail(f"the job did not end within {timeout} s\n{self.output()}")
-
-    def kill9(self) -> None:
-        os.killpg(self.proc.pid, signal.SIGKILL)  # the trainer and any worker, as a lost node would
-        self.proc.wait(timeout=60)
+def launch(world, tmp_path, run, *extra, park_at=None, name="job") -> TrainJob:
+    """jobs/train_synthetic.py on the 6 samples, one epoch, no evaluation or checkpoint unless ``extra``
+    asks; parked at loss call ``park_at`` if given."""
+    args = ["--shards", str(world["root"] / "shards"), "--run", run, "--runs_dir", str(tmp_path / "runs"),
+            "--resume", "auto", "--data.num_workers", "0", "--data.shuffle_buffer", "0",
+            "--set", "model.use_sam=false", "--set", "loss.use_semantic=false", "--train.progress_bar", "false",
+            "--train.epochs", "1", "--schedule.warmup_epochs", "0", "--train.log_every", "1",
+            "--eval.every_steps", "0", "--eval.at_end", "false", "--checkpoint.every_steps", "0",
+            "--tracking.experiment", f"faults-{tmp_path.name}", *extra]
+    return TrainJob(world["root"] / "wrapper.py", tmp_path, args, uri=world["uri"],
+                    park_at=() if park_at is None else (park_at,), name=name)
 
 
 def _client(world):
@@ -153,7 +73,7 @@ def test_kill9_before_the_first_checkpoint_resumes_in_the_same_mlflow_run(world,
     """13.1: a run killed before its first checkpoint restarts at step 0 in the MLflow run it had opened
     (one run, none left RUNNING), and both launches say in one line what they do."""
     run_dir = tmp_path / "runs" / "synthetic" / "r"
-    a = Job(world, tmp_path, "r", "--train.max_steps", "2", park_at=1, name="a")
+    a = launch(world, tmp_path, "r", "--train.max_steps", "2", park_at=1, name="a")
     a.parked()  # step 0 done, step 1 in progress, nothing saved
     a.kill9()
     assert f"run folder {run_dir} does not exist: starting a new run" in a.out.read_text(), a.output()
@@ -161,8 +81,8 @@ def test_kill9_before_the_first_checkpoint_resumes_in_the_same_mlflow_run(world,
     assert [(r.info.run_id, r.info.status) for r in _runs(world, tmp_path)] == [(run_id, "RUNNING")]
     assert not list((run_dir / "checkpoints").glob("step-*"))
 
-    b = Job(world, tmp_path, "r", "--train.max_steps", "2", name="b")
-    assert b.wait() == 0, b.output()
+    b = launch(world, tmp_path, "r", "--train.max_steps", "2", name="b")
+    assert b.wait()[0] == 0, b.output()
     assert (f"no complete checkpoint in {run_dir / 'checkpoints'}: starting at step 0 in MLflow run {run_id}"
             in b.out.read_text()), b.output()
     runs = _runs(world, tmp_path)
@@ -175,11 +95,11 @@ def test_a_second_launch_of_a_running_run_is_refused_with_the_holders_pid(world,
     """13.3: while one process trains a run, a second launch of it exits 2 naming the holder's PID and
     writes nothing."""
     run_dir = tmp_path / "runs" / "synthetic" / "r"
-    a = Job(world, tmp_path, "r", "--train.max_steps", "2", park_at=0, name="a")
+    a = launch(world, tmp_path, "r", "--train.max_steps", "2", park_at=0, name="a")
     pid = a.parked()
     before = _snapshot(run_dir)
-    b = Job(world, tmp_path, "r", "--train.max_steps", "2", name="b")
-    rc = b.wait()
+    b = launch(world, tmp_path, "r", "--train.max_steps", "2", name="b")
+    rc, _ = b.wait()
     err = b.err.read_text()
     assert rc == 2, b.output()
     assert f"process {pid} on host" in err and "in use" in err, b.output()
@@ -194,12 +114,12 @@ def test_kill9_after_a_checkpoint_then_resume_logs_every_step_once(world, tmp_pa
     resume: the history read back with MlflowClient holds each step once; the resume is recorded."""
     run_dir = tmp_path / "runs" / "synthetic" / "r"
     common = ("--train.max_steps", "4", "--checkpoint.every_steps", "2")
-    a = Job(world, tmp_path, "r", *common, park_at=3, name="a")
+    a = launch(world, tmp_path, "r", *common, park_at=3, name="a")
     a.parked()  # steps 1..3 done (step 3 logged on the console), checkpoint at 2, step 4 in progress
     a.kill9()
     assert "step 3/4" in a.out.read_text(), a.output()
-    b = Job(world, tmp_path, "r", *common, name="b")
-    assert b.wait() == 0, b.output()
+    b = launch(world, tmp_path, "r", *common, name="b")
+    assert b.wait()[0] == 0, b.output()
     assert f"resumed from {run_dir / 'checkpoints' / 'step-00000002'} at step 2" in b.out.read_text()
     [run] = _runs(world, tmp_path)
     client = _client(world)
@@ -222,12 +142,12 @@ def test_sigterm_to_the_process_group_saves_and_resumes_at_the_next_step(world, 
     traceback; --resume auto continues at the next step."""
     run_dir = tmp_path / "runs" / "synthetic" / "r"
     common = ("--train.max_steps", "4", "--data.num_workers", "1")
-    a = Job(world, tmp_path, "r", *common, park_at=1, name="a")
+    a = launch(world, tmp_path, "r", *common, park_at=1, name="a")
     a.parked()  # step 0 done, step 1 in progress
     os.killpg(a.proc.pid, signal.SIGTERM)
     time.sleep(0.5)  # let it reach the worker too before the step goes on
     a.release()
-    assert a.wait() == 143, a.output()
+    assert a.wait()[0] == 143, a.output()
     out, err = a.out.read_text(), a.err.read_text()
     assert "SIGTERM: saving a checkpoint at step 2 and stopping" in out, a.output()
     assert "Traceback" not in err, a.output()
@@ -237,8 +157,8 @@ def test_sigterm_to_the_process_group_saves_and_resumes_at_the_next_step(world, 
     assert run.info.status == "KILLED"
     assert [m.step for m in _client(world).get_metric_history(run.info.run_id, "train/loss")] == [1, 2]
 
-    b = Job(world, tmp_path, "r", *common, name="b")
-    assert b.wait() == 0, b.output()
+    b = launch(world, tmp_path, "r", *common, name="b")
+    assert b.wait()[0] == 0, b.output()
     assert f"resumed from {ckpt} at step 2" in b.out.read_text()
     [run] = _runs(world, tmp_path)
     assert run.info.status == "FINISHED" and json.loads(run.data.tags["resume.1"])["previous_status"] == "KILLED"
