@@ -185,6 +185,53 @@ def test_the_schedule_is_what_the_optimizer_applies_at_every_step(tmp_path, shar
     assert seen == pytest.approx([_closed_form_lr(s, 1e-3, 3, 6, 0.1) for s in range(5)], rel=1e-12)
 
 
+@pytest.mark.parametrize("name", ["adam", "adamw"])
+@pytest.mark.parametrize("fused", [True, False])
+def test_the_optimizer_takes_adams_first_step_fused_or_not(name, fused):
+    """optim.fused reaches the optimizer, and either way the first step is Adam's closed form: with
+    bias correction m̂ = g and v̂ = g², so p ← p − lr·g/(|g| + eps) (AdamW first decays p by lr·wd).
+    Catches the option not passed, betas/eps/weight decay not passed, the wrong class for a name."""
+    from pipeline.train.config import OptimConfig
+
+    g = torch.Generator().manual_seed(0)
+    p0 = [torch.randn(7, 5, generator=g, dtype=torch.float64).float(), torch.randn(3, generator=g).float()]
+    grads = [torch.randn(p.shape, generator=g) * 10.0 ** torch.randint(-3, 2, p.shape, generator=g) for p in p0]
+    params = [torch.nn.Parameter(p.clone()) for p in p0]
+    cfg = OptimConfig(name=name, lr=0.01, eps=1e-3, weight_decay=0.5, fused=fused)
+    opt = tr.make_optimizer(cfg, params)
+    assert type(opt) is (torch.optim.Adam if name == "adam" else torch.optim.AdamW)
+    assert opt.param_groups[0]["fused"] is fused
+    for p, gr in zip(params, grads):
+        p.grad = gr.clone()
+    opt.step()
+    for p, p_0, gr in zip(params, p0, grads):
+        p_0, gr = p_0.double(), gr.double()
+        if name == "adam":  # L2 on the gradient
+            gr = gr + 0.5 * p_0
+            expect = p_0 - 0.01 * gr / (gr.abs() + 1e-3)
+        else:  # decoupled decay
+            expect = p_0 * (1 - 0.01 * 0.5) - 0.01 * gr / (gr.abs() + 1e-3)
+        np.testing.assert_allclose(p.detach().double().numpy(), expect.numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_a_resume_takes_optim_fused_from_its_config_not_from_the_checkpoint(tmp_path, shards):
+    """The optimizer state a checkpoint holds carries the saving run's param-group flags; a resume
+    with ``optim.fused=false`` after a run with the default (fused) steps with the per-parameter loop."""
+    from torch.optim.optimizer import register_optimizer_step_pre_hook
+
+    over = dict(train={"epochs": 2, "max_steps": 1, "log_every": 1}, tracking={"enabled": False})
+    tr.run(_cfg(tmp_path, shards / "three", run="r", **over))
+    seen = []
+    handle = register_optimizer_step_pre_hook(lambda opt, args, kwargs: seen.append(opt.param_groups[0]["fused"]))
+    try:
+        over["train"]["max_steps"] = 2
+        tr.run(_cfg(tmp_path, shards / "three", run="r", checkpoint={"resume": "auto"}, optim={"fused": False},
+                    **over))
+    finally:
+        handle.remove()
+    assert seen == [False]
+
+
 def test_resume_continues_run_and_matches_uninterrupted(tmp_path, shards, capsys):
     sched = {"warmup_epochs": 1, "min_lr_ratio": 0.2}  # so that a resume that restarts the schedule shows
     over = dict(train={"epochs": 2, "max_steps": 2, "log_every": 1}, data={"shuffle_buffer": 4}, schedule=sched)

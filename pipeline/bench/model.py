@@ -319,7 +319,7 @@ def measure(spec: dict) -> dict:
     amp = torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=cuda)
     forward = torch.compile(model) if spec.get("compile") else model
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=1e-4)
+    opt = torch.optim.Adam(params, lr=1e-4, fused=True)  # the trainer's default (optim.fused)
     ranges = Ranges(sync=(lambda: torch.cuda.synchronize(device)) if cuda else (lambda: None))
     part = spec["part"]
     step_no = [0]

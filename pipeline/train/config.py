@@ -90,6 +90,11 @@ class OptimConfig:
     # The paper does not clip; 10 only cuts rare spikes (the balanced loss keeps
     # gradients on the depth term's scale).  0 disables clipping.
     max_grad_norm: float = 10.0
+    # torch's fused Adam kernel: one pass over every parameter instead of a loop of small ops per
+    # tensor, the same update up to float rounding.  Measured on this 2-core CPU (33 M parameters,
+    # the synthetic recipe's model): 36 ms a step against 142 ms for the loop (docs/benchmarks.md,
+    # the model benchmark).  False: the per-parameter loop (torch's default).
+    fused: bool = True
 
 
 @dataclass

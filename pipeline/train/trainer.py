@@ -61,7 +61,7 @@ from pipeline import storage
 from pipeline.schema import CAMERA_RINGS
 from pipeline.fileio import write_atomic
 from pipeline.train.checkpoint import CheckpointManager, CheckpointSpaceError
-from pipeline.train.config import ConfigError, TrainConfig, check_weight_files, flatten, to_yaml
+from pipeline.train.config import ConfigError, OptimConfig, TrainConfig, check_weight_files, flatten, to_yaml
 from pipeline.train.errors import DataError, UserError
 from pipeline.train.evaluate import EvalSpec, PartialEvaluationError, check_complete, evaluate, publish
 from pipeline.train.run_folder import RunPlan, plan_run, write_record
@@ -150,6 +150,13 @@ def _mixed_precision(cfg: TrainConfig, cpu: bool) -> str:
     if cpu:
         return "no"
     return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+
+
+def make_optimizer(cfg: OptimConfig, params: list[torch.nn.Parameter]) -> torch.optim.Optimizer:
+    """The optimizer ``cfg`` names (Adam or AdamW), over ``params``."""
+    opt_cls = torch.optim.Adam if cfg.name == "adam" else torch.optim.AdamW
+    return opt_cls(params, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps, weight_decay=cfg.weight_decay,
+                   fused=cfg.fused)
 
 
 def fill_deepspeed_auto(ds_config: dict, cfg: TrainConfig) -> dict:
@@ -931,10 +938,7 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
     model = SemiSMD(cfg.model)
     if cfg.train.channels_last:
         _to_channels_last(model)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt_cls = torch.optim.Adam if cfg.optim.name == "adam" else torch.optim.AdamW
-    optimizer = opt_cls(params, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), eps=cfg.optim.eps,
-                        weight_decay=cfg.optim.weight_decay)
+    optimizer = make_optimizer(cfg.optim, [p for p in model.parameters() if p.requires_grad])
     model, optimizer = acc.prepare(model, optimizer)  # compiled here when train.compile is on
     core = acc.unwrap_model(model, keep_torch_compile=False)  # evaluation runs the plain module
     ckpt = CheckpointManager(plan.run_dir / "checkpoints", acc, keep_last=cfg.checkpoint.keep_last)
@@ -942,6 +946,8 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
     loss_fn = SemiSMDLoss(cfg.loss)
     if plan.resume_from is not None:
         loaded = ckpt.load(plan.resume_from)
+        for group in optimizer.param_groups:  # the loaded groups carry the saving run's flag; the config decides
+            group["fused"] = cfg.optim.fused
         state.update(loaded)
         loss_fn.load_state_dict(loaded.get("loss_balance"))
         if main:
