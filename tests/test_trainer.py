@@ -686,6 +686,45 @@ def test_held_metrics_reach_mlflow_when_the_run_ends(tmp_path, mlflow_uri):
     assert _client_for(mlflow_uri).get_run(run_id).info.status == "FAILED"
 
 
+def test_a_spool_file_the_store_refuses_or_cannot_read_holds_back_nothing_after_it(tmp_path, mlflow_uri, capsys):
+    """A real sqlite store refuses a metric name with '#' (a camera named 'cam#1' in a user's dataset)
+    with HTTP 400; a spool file can also be damaged.  Neither may block the spool: the refused key is
+    set aside in tracking-spool/rejected/ (the file's other metrics are sent), the damaged file moved
+    there whole, the later files sent; no outage is declared.  A tag the store refuses is named and
+    dropped, the others set."""
+    from accelerate import Accelerator
+
+    from pipeline.train.tracking import Tracker
+
+    tracker = Tracker(Accelerator(cpu=True), True, mlflow_uri, f"refused-{tmp_path.name}")
+    run_id = tracker.start("refused")
+    tracker.attach(tmp_path / "run")
+    tracker.log_metrics({"val/cam#1/abs_rel": 0.5, "val/all/abs_rel": 0.25}, 1)
+    tracker.spool(1)
+    (tmp_path / "run" / "tracking-spool" / "step-00000002.json").write_text('{"run_id": "')  # torn
+    tracker.log_metrics({"train/loss": 1.5}, 3)
+    tracker.spool(3)
+    assert tracker.send_spool() is True
+    err = capsys.readouterr().err
+    client = _client_for(mlflow_uri)
+    assert [(m.step, m.value) for m in client.get_metric_history(run_id, "val/all/abs_rel")] == [(1, 0.25)]
+    assert [(m.step, m.value) for m in client.get_metric_history(run_id, "train/loss")] == [(3, 1.5)]
+    spool = tmp_path / "run" / "tracking-spool"
+    assert sorted(p.name for p in spool.iterdir()) == ["rejected"]
+    kept = json.loads((spool / "rejected" / "step-00000001.json").read_text())
+    assert [row[:2] for row in kept["metrics"]] == [["val/cam#1/abs_rel", 0.5]] and list(kept["refused"]) == [
+        "val/cam#1/abs_rel"]
+    assert (spool / "rejected" / "step-00000002.json").read_text() == '{"run_id": "'
+    assert "step-00000001.json is not sent to MLflow as it is: the store refused val/cam#1/abs_rel" in err, err
+    assert "step-00000002.json is not sent to MLflow as it is: it cannot be read" in err, err
+    assert "did not take" not in err, err  # no outage: the store answered
+    tracker.set_tags({"ok": "1", "bad#tag": "2"})
+    err = capsys.readouterr().err
+    assert "refused the tag 'bad#tag'" in err and "did not take" not in err, err
+    assert client.get_run(run_id).data.tags["ok"] == "1" and not tracker._pending_tags
+    tracker.end("FINISHED")
+
+
 def _client_for(uri):
     from mlflow import MlflowClient
 

@@ -58,6 +58,16 @@ from pipeline.train.errors import TrackingError
 
 MLFLOW_STATUSES = ("FINISHED", "FAILED", "KILLED")
 SPOOL_DIR = "tracking-spool"  # in the run folder
+REJECTED_DIR = "rejected"  # in the spool: files the store refused or that cannot be read
+
+
+def is_rejection(e: BaseException) -> bool:
+    """True when the store answered and refused the request itself (HTTP 400 or 404: an invalid metric
+    name, a run deleted or not in the store), which sending again will not change; False for an
+    outage (no answer, 5xx, 429) and for refusals an operator fixes (401, 403: credentials)."""
+    from mlflow.exceptions import MlflowException
+
+    return isinstance(e, MlflowException) and e.get_http_status_code() in (400, 404)
 _SPOOL_RE = re.compile(r"^step-(\d{8})\.json$")
 # The run's MLflow client: a request to a server that is gone fails in about 2 s (measured: refused
 # connection, 2 retries, back-off factor 1) or HTTP_TIMEOUT_S for one that hangs; set unless the
@@ -148,14 +158,20 @@ class Tracker:
             raise TrackingError(f"cannot reach the MLflow tracking server {self.tracking_uri!r} ({_first_line(e)}); "
                                 f"start it, or point MLFLOW_TRACKING_URI at one that answers (no step was run)") from None
 
-    def _try(self, what: str, fn, *args, force: bool = False, **kw) -> bool:
+    def _try(self, what: str, fn, *args, force: bool = False, on_reject=None, **kw) -> bool:
         """``fn(*args, **kw)``; False (after ONE warning line per outage) when the store does not take it.
-        During an outage nothing is tried before ``RETRY_S`` has passed, unless ``force``."""
+        During an outage nothing is tried before ``RETRY_S`` has passed, unless ``force``.  With
+        ``on_reject``, a store that answers but refuses the request (:func:`is_rejection`) is no outage:
+        ``on_reject(exception)`` is called and False returned."""
         if self._down and not force and time.monotonic() < self._retry_at:
             return False
         try:
             fn(*args, **kw)
         except Exception as e:  # noqa: BLE001 - tracking must never stop training
+            if on_reject is not None and is_rejection(e):
+                self._answers_again()
+                on_reject(e)
+                return False
             if not self._down:
                 print(f"warning: MLflow tracking store {self.tracking_uri} did not take {what} ({_first_line(e)}): "
                       f"training goes on; metrics wait in {self.spool_dir or 'the run folder'} and are sent when it "
@@ -164,10 +180,13 @@ class Tracker:
             self._down = True
             self._retry_at = time.monotonic() + RETRY_S
             return False
+        self._answers_again()
+        return True
+
+    def _answers_again(self) -> None:
         if self._down:
             print(f"MLflow tracking store {self.tracking_uri} answers again", file=sys.stderr, flush=True)
             self._down = False
-        return True
 
     def _client(self):
         if self.client is None:
@@ -339,16 +358,63 @@ class Tracker:
         from mlflow.entities import Metric, RunTag
 
         for _, path in self.spool_files():
-            record = json.loads(path.read_text())
-            metrics = [Metric(k, float(v), int(ts), int(st)) for k, v, ts, st in record["metrics"]]
-            tags = [RunTag(k, str(v)) for k, v in record.get("tags", {}).items()]
+            try:
+                record = json.loads(path.read_text())
+                run_id = record["run_id"]
+                metrics = [Metric(k, float(v), int(ts), int(st)) for k, v, ts, st in record["metrics"]]
+                tags = [RunTag(k, str(v)) for k, v in record.get("tags", {}).items()]
+            except (OSError, ValueError, KeyError, TypeError) as e:  # damaged: it would block every later file
+                self._set_aside(path, f"it cannot be read ({_first_line(e)})")
+                continue
+            refused = []
             # the client splits a long batch into requests MLflow takes
-            if not self._try(f"the metrics spooled in {path.name}", self.client.log_batch, record["run_id"],
-                             metrics=metrics, tags=tags, force=force):
-                return False
-            path.unlink()
+            if self._try(f"the metrics spooled in {path.name}", self.client.log_batch, run_id,
+                         metrics=metrics, tags=tags, force=force, on_reject=refused.append):
+                path.unlink()
+            elif not refused:
+                return False  # an outage: this file and the later ones wait
+            else:
+                # refused as a whole (one bad name, a deleted run): send it key by key, so that only what
+                # the store refuses is held back; a key sent twice adds nothing (original timestamps)
+                kept = self._send_key_by_key(run_id, metrics, tags)
+                if kept is None:
+                    return False  # an outage began meanwhile: the file waits
+                self._set_aside(path, f"the store refused {', '.join(sorted(kept['refused']))} "
+                                      f"({_first_line(refused[0])})", kept)
             force = False  # the store answered: no need to force the next file
         return True
+
+    def _send_key_by_key(self, run_id: str, metrics: list, tags: list) -> dict | None:
+        """Send each metric key's points, and each tag, in a request of its own.  Returns a spool record
+        of what the store refused (with its reasons under "refused"), or None if it stopped answering."""
+        by_key: dict[str, list] = {}
+        for m in metrics:
+            by_key.setdefault(m.key, []).append(m)
+        kept = {"run_id": run_id, "metrics": [], "tags": {}, "refused": {}}
+        for key, group in [(k, {"metrics": g}) for k, g in by_key.items()] + [(t.key, {"tags": [t]}) for t in tags]:
+            refused = []
+            if self._try(f"{key!r}", self.client.log_batch, run_id, on_reject=refused.append, **group):
+                continue
+            if not refused:
+                return None
+            kept["refused"][key] = _first_line(refused[0])
+            kept["metrics"] += [[m.key, m.value, m.timestamp, m.step] for m in group.get("metrics", [])]
+            kept["tags"].update({t.key: t.value for t in group.get("tags", [])})
+        return kept
+
+    def _set_aside(self, path: Path, why: str, record: dict | None = None) -> None:
+        """Take a spool file out of the spool, into ``tracking-spool/rejected/`` (for a person to read), so
+        that it holds back none of the files after it: the file itself, or ``record`` (what of it the store
+        refused) in its place."""
+        dest = path.parent / REJECTED_DIR / path.name
+        dest.parent.mkdir(exist_ok=True)
+        if record is None:
+            os.replace(path, dest)
+        else:
+            write_atomic(dest, json.dumps(record, indent=1))
+            path.unlink()
+        print(f"warning: {path} is not sent to MLflow as it is: {why}; kept in {dest}, the later spool files go on",
+              file=sys.stderr, flush=True)
 
     def flush(self, force: bool = True) -> None:
         """Send the held metrics straight away, not through the spool (the end of a failed run: they are
@@ -364,8 +430,18 @@ class Tracker:
         from mlflow.entities import RunTag
 
         tags = {k: str(v) for k, v in tags.items()}
-        if not self._try("tags", self.client.log_batch, self.run_id, tags=[RunTag(k, v) for k, v in tags.items()]):
-            self._pending_tags.update(tags)
+        refused = []
+        if self._try("tags", self.client.log_batch, self.run_id, tags=[RunTag(k, v) for k, v in tags.items()],
+                     on_reject=refused.append):
+            return
+        if refused:  # the store answered and refused the batch: keep what it takes, name what it does not
+            kept = self._send_key_by_key(self.run_id, [], [RunTag(k, v) for k, v in tags.items()])
+            if kept is not None:
+                for key, why in kept["refused"].items():
+                    print(f"warning: MLflow refused the tag {key!r} of run {self.run_id}: {why}", file=sys.stderr,
+                          flush=True)
+                return
+        self._pending_tags.update(tags)
 
     def log_artifact(self, local_path: str | os.PathLike, artifact_path: str | None = None) -> None:
         if self._active:
