@@ -84,7 +84,7 @@ _WORKER = textwrap.dedent(r'''
                                 "steps_per_print": 10**9}),
                       ("shipped", shipped)):
         m, x, y = model_and_data()
-        opt = torch.optim.Adam(m.parameters(), lr=1e-2)
+        opt = torch.optim.Adam(m.parameters(), lr=1e-2, fused=True)  # the trainer's default (optim.fused)
         engine, _, _, _ = deepspeed.initialize(model=m, optimizer=opt, config=cfg)
         dtype = torch.bfloat16 if engine.bfloat16_enabled() else torch.float32
         losses = []
@@ -113,7 +113,7 @@ _WORKER = textwrap.dedent(r'''
     net = SemiSMD(ModelConfig(use_sam=False, sam_encoder="tiny", stst_channels=32, stst_height=4, stst_width=6,
                               stst_heads=2, pose_channels=16))
     loss_fn = SemiSMDLoss(LossConfig(use_semantic=False))
-    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=1e-4)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=1e-4, fused=True)
     cfg = {"train_micro_batch_size_per_gpu": 1, "gradient_accumulation_steps": 1, "gradient_clipping": 10.0,
            "zero_optimization": {"stage": 2}, "steps_per_print": 10**9}
     engine, _, _, _ = deepspeed.initialize(model=net, optimizer=opt, config=cfg)
@@ -180,7 +180,8 @@ def test_zero2_two_cpu_processes(tmp_path):
     assert sm0["max_rank_diff"] == 0.0 and sm1["max_rank_diff"] == 0.0
     assert all(v == v and v > 0 for v in sm0["losses"] + sm1["losses"]) and sm0["losses"] != sm1["losses"]
 
-    # Reference: one process, plain torch Adam on the mean of both ranks' losses (= DDP's mean gradient).
+    # Reference: one process, plain torch Adam (the per-parameter loop) on the mean of both ranks' losses
+    # (= DDP's mean gradient): ZeRO-2 with the fused kernel the trainer passes it takes the same steps.
     torch.manual_seed(0)
     m = torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1))
     g = torch.Generator().manual_seed(1)
