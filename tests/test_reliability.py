@@ -277,9 +277,7 @@ def small_fs(tmp_path):
         return fs
 
     yield make
-    for proc in STARTED:  # nothing may hold files there when it is unmounted
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+    kill_started()  # nothing may hold files there when it is unmounted
     for fs in made:
         fs.close()
 
@@ -393,7 +391,7 @@ def _start(tmp_path, script, *args, park=None) -> tuple[subprocess.Popen, Path]:
     (tmp_path / "jobwrap.py").write_text(_JOB_WRAPPER)
     marker = tmp_path / "parked"
     env = job_env(PARK_MARKER=str(marker), PARK_BATCH=str(-1 if park is None else park),
-               MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path / 'mlflow.db'}")
+                  MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path / 'mlflow.db'}")
     with open(tmp_path / "job.log", "w") as log:
         proc = subprocess.Popen([sys.executable, str(tmp_path / "jobwrap.py"), str(REPO / "jobs" / script), *args],
                                 cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)

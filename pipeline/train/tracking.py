@@ -59,15 +59,6 @@ from pipeline.train.errors import TrackingError
 MLFLOW_STATUSES = ("FINISHED", "FAILED", "KILLED")
 SPOOL_DIR = "tracking-spool"  # in the run folder
 REJECTED_DIR = "rejected"  # in the spool: files the store refused or that cannot be read
-
-
-def is_rejection(e: BaseException) -> bool:
-    """True when the store answered and refused the request itself (HTTP 400 or 404: an invalid metric
-    name, a run deleted or not in the store), which sending again will not change; False for an
-    outage (no answer, 5xx, 429) and for refusals an operator fixes (401, 403: credentials)."""
-    from mlflow.exceptions import MlflowException
-
-    return isinstance(e, MlflowException) and e.get_http_status_code() in (400, 404)
 _SPOOL_RE = re.compile(r"^step-(\d{8})\.json$")
 # The run's MLflow client: a request to a server that is gone fails in about 2 s (measured: refused
 # connection, 2 retries, back-off factor 1) or HTTP_TIMEOUT_S for one that hangs; set unless the
@@ -79,6 +70,15 @@ RETRY_S = 30.0  # during an outage, requests are tried again at most this often 
 def _first_line(e: BaseException) -> str:
     text = str(getattr(e, "message", None) or e).strip().splitlines()
     return (text[0] if text else type(e).__name__)[:300]
+
+
+def is_rejection(e: BaseException) -> bool:
+    """True when the store answered and refused the request itself (HTTP 400 or 404: an invalid metric
+    name, a run deleted or not in the store), which sending again will not change; False for an
+    outage (no answer, 5xx, 429) and for refusals an operator fixes (401, 403: credentials)."""
+    from mlflow.exceptions import MlflowException
+
+    return isinstance(e, MlflowException) and e.get_http_status_code() in (400, 404)
 
 
 def default_tracking_uri(job_dir: str | os.PathLike) -> str:
@@ -430,12 +430,12 @@ class Tracker:
         from mlflow.entities import RunTag
 
         tags = {k: str(v) for k, v in tags.items()}
+        entries = [RunTag(k, v) for k, v in tags.items()]
         refused = []
-        if self._try("tags", self.client.log_batch, self.run_id, tags=[RunTag(k, v) for k, v in tags.items()],
-                     on_reject=refused.append):
+        if self._try("tags", self.client.log_batch, self.run_id, tags=entries, on_reject=refused.append):
             return
         if refused:  # the store answered and refused the batch: keep what it takes, name what it does not
-            kept = self._send_key_by_key(self.run_id, [], [RunTag(k, v) for k, v in tags.items()])
+            kept = self._send_key_by_key(self.run_id, [], entries)
             if kept is not None:
                 for key, why in kept["refused"].items():
                     print(f"warning: MLflow refused the tag {key!r} of run {self.run_id}: {why}", file=sys.stderr,
