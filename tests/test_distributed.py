@@ -236,3 +236,38 @@ def test_two_process_ddp_run_stopped_by_sigterm_on_one_rank_then_resumed(tmp_pat
     st = json.loads((ckpts / "step-00000004" / "train_state.json").read_text())
     assert st["world_size"] == 2 and len(st["rng"]) == 2 and st["mlflow_run_id"] == r0["run_id"]
     assert (ckpts / "step-00000004" / "random_states_1.pkl").is_file()
+
+
+@pytest.mark.slow  # one two-process launch (under a minute): CI's slow tier
+@pytest.mark.parametrize("overrides", [["--loss.motion", "odometry"], ["--loss.use_reprojection", "false",
+                                                                       "--loss.use_semantic", "false"]],
+                         ids=["odometry_motion", "depth_loss_only"])
+def test_two_process_ddp_trains_when_nothing_trains_the_pose_net(tmp_path, overrides):
+    """``loss.motion: odometry`` (the learning benchmark's ceiling) and the depth loss alone leave the pose
+    net without a gradient: DDP must be told (find_unused_parameters) or its second step fails with
+    "Expected to have finished reduction in the prior iteration"."""
+    shards = tmp_path / "shards"
+    _build(shards, "train", 4)
+    _build(shards, "val", 2)
+    script = tmp_path / "train_2proc.py"
+    script.write_text(_SCRIPT)
+    args = ["--run", "ddp", "--runs_dir", str(tmp_path / "runs"), "--data.shards", str(shards),
+            "--data.num_workers", "0", "--data.val_num_workers", "0", "--train.epochs", "2",
+            "--train.log_every", "1", "--train.progress_bar", "false", "--schedule.warmup_epochs", "0.5",
+            "--eval.every_steps", "0", "--eval.num_vis", "0", "--checkpoint.every_steps", "0", *overrides]
+    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI",) and not k.startswith("ACCELERATE_")}
+    env.update(PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
+    out = tmp_path / "out"
+    out.mkdir()
+    proc = _launch(tmp_path, script, out, args, env)
+    try:
+        proc.wait(timeout=900)  # 4 steps and one evaluation on 2 ranks: minutes under load
+    except subprocess.TimeoutExpired:
+        pass
+    finally:
+        _kill_all(proc, out, script)
+    r0, r1 = _ranks(proc, out)
+    assert (r0["world"], r1["world"]) == (2, 2)
+    assert r0["step"] == r1["step"] == 4 and r0["status"] == r1["status"] == "FINISHED"
+    assert r0["digest"] == r1["digest"]  # the trained parameters still agree across the ranks
+    assert r0["eval"]["val/pose/samples"] == 2  # the untrained pose net is still scored
