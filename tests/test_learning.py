@@ -232,6 +232,64 @@ def test_equal_steps_comparison_takes_each_variants_evaluation_at_the_common_ste
     text = table_equal_steps(result)
     assert "step 250" in text and "0.500" in text and "0.450" in text and "0.300" not in text
 
+def test_repeats_interleave_the_variants_each_run_in_its_own_folder_and_the_summary_averages_them(
+        tmp_path, monkeypatch, capsys):
+    """--repeats 2 of two variants: the trainer is called full, depth_only, full, depth_only (the machine's
+    speed drifts, so one variant's repeats back to back would give it another hour), each time with a
+    run name of its own (the trainer refuses a run folder that exists, so a shared one would end the
+    benchmark after the first run); the JSON keys are NAME, NAME.2; the summary's figures are the closed-form mean, lowest and highest of the runs' ends and the mean
+    of their last-three medians.  A name given twice in --variants is refused (exit 2).  The trainer is
+    replaced by one that writes the evaluation files a run writes (the orchestration is under test;
+    the real trainer is in the test above)."""
+    import types
+
+    sys.path.insert(0, str(REPO / "jobs"))
+    import benchmark_learning
+    from pipeline.train import trainer
+
+    ends = {"full": [0.40, 0.30], "depth_only": [0.55, 0.51]}
+    calls = []
+
+    def fake_run(cfg):
+        calls.append(cfg.run)
+        name = "full" if cfg.loss.use_reprojection else "depth_only"  # depth_only switches it off
+        dense = [0.7, 0.6, 0.5, ends[name][1 if cfg.run.endswith(".2") else 0]]
+        run_dir = Path(cfg.runs_dir) / "synthetic" / cfg.run
+        (run_dir / "eval").mkdir(parents=True)
+        for i, d in enumerate(dense):
+            metrics = {"val/all/abs_rel": d, "val/all/a1": 0.5, "val_dense/all/abs_rel": d, "val_dense/all/a1": 0.5,
+                       "val/pose/trans_err_m": 0.4, "val/pose/rot_err_deg": 0.2}
+            (run_dir / "eval" / f"step-{100 * i:08d}.json").write_text(json.dumps(
+                {"step": 100 * i, "train_minutes": float(i), "metrics": metrics}))
+        return types.SimpleNamespace(step=300, run_dir=run_dir, signal=None)
+
+    monkeypatch.setattr(trainer, "run", fake_run)
+    common = ["--minutes", "1", "--train-scenes", "1", "--train-frames", "2", "--val-scenes", "1", "--val-frames",
+              "2", "--threads", "1", "--shards-dir", str(tmp_path / "shards"), "--runs-dir", str(tmp_path / "runs"),
+              "--set", "tracking.enabled=false"]
+    out = tmp_path / "learning.json"
+    assert benchmark_learning.main([*common, "--variants", "full,depth_only", "--repeats", "2",
+                                    "--json", str(out)]) == 0
+    assert [c.split("-", 2)[-1] for c in calls] == ["full", "depth_only", "full.2", "depth_only.2"]
+    assert len(set(calls)) == 4
+    res = json.loads(out.read_text())
+    assert list(res["variants"]) == ["full", "depth_only", "full.2", "depth_only.2"]
+    assert res["variants"]["full.2"]["variant"] == "full" and res["variants"]["full.2"]["repeat"] == 2
+    from pipeline.bench.learning import summary
+
+    s = summary(res)
+    assert s["full"]["runs"] == 2 and s["full"]["dense_end"] == pytest.approx(0.35)
+    assert (s["full"]["dense_end_min"], s["full"]["dense_end_max"]) == (0.30, 0.40)
+    # medians of the last three: full (0.6, 0.5, 0.40) -> 0.5 and (0.6, 0.5, 0.30) -> 0.5; depth_only 0.55, 0.51
+    assert s["full"]["dense_last3"] == pytest.approx(0.5) and s["depth_only"]["dense_last3"] == pytest.approx(0.53)
+    assert "over the repeats" in capsys.readouterr().out
+
+    calls.clear()
+    assert benchmark_learning.main([*common, "--variants", "full,depth_only,full", "--json",
+                                    str(tmp_path / "twice.json")]) == 2
+    assert calls == [] and "names a variant twice (full)" in capsys.readouterr().err
+
+
 # Bounds from the measured values (docstrings) with a margin for the run-to-run swing: AbsRel about
 # 20 % above what was measured, translation 15 % (its swing between evaluations was 2 cm), δ<1.25
 # below the measured median.  Not the goals of issue 18 (dense AbsRel 0.10, 5 cm), which the model

@@ -15,7 +15,14 @@ Variants: ``full``, ``no_stst``, ``no_sam``, ``no_dm``, ``no_curvature``, ``no_d
 (the sparse depth loss alone), any named ablation of ``jobs/configs/ablations/`` (e.g. ``t3-1``), and
 ``NAME=key=value;key=value`` for an ad-hoc variant (``lr2e4=optim.lr=2e-4``).
 
-JSON: ``{"config": {..., "motion_baselines": {"mean"|"zero": {"train_cm", "val_cm"}}}, "variants": {name: {"overrides": [...], "steps": ..., "points": [{"minutes",
+``--repeats N`` trains every variant N times, interleaved (``full, depth_only, full, depth_only``):
+the machine's speed drifts over an hour, so running one variant's repeats back to back would give
+it the other hour.  The first run of a variant keeps its name in the JSON, the later ones are
+``NAME.2`` ... ``NAME.N``; each entry names its ``variant`` and ``repeat``, and a summary table
+gives, per variant over its runs, the mean, lowest and highest dense AbsRel at the end and the
+mean of the median of the last three evaluations.
+
+JSON: ``{"config": {..., "motion_baselines": {"mean"|"zero": {"train_cm", "val_cm"}}}, "variants": {name: {"variant", "repeat", "overrides": [...], "steps": ..., "points": [{"minutes",
 "step", "abs_rel", "a1" (LiDAR), "dense_abs_rel", "dense_a1" (exact dense depth), "trans_cm",
 "rot_deg" (validation pairs), "train_trans_cm", "train_rot_deg" (training pairs, None at step 0),
 "cameras": {cam: dense AbsRel}}, ...]}}}``.
@@ -211,6 +218,34 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def summary(result: dict) -> dict[str, dict]:
+    """Per variant over its runs (``--repeats``): {name: {"runs", "steps" (mean), "dense_end" (mean),
+    "dense_end_min", "dense_end_max", "dense_last3" (mean of each run's median of its last three
+    evaluations)}}; runs without a dense evaluation after step 0 are left out."""
+    import numpy as np
+
+    groups: dict[str, list[dict]] = {}
+    for key, v in result["variants"].items():
+        dense = [p["dense_abs_rel"] for p in v["points"] if p["step"] > 0 and p.get("dense_abs_rel") is not None]
+        if dense:
+            groups.setdefault(v.get("variant", key), []).append(
+                {"steps": v["points"][-1]["step"], "end": dense[-1], "last3": float(np.median(dense[-3:]))})
+    return {name: {"runs": len(g), "steps": float(np.mean([r["steps"] for r in g])),
+                   "dense_end": float(np.mean([r["end"] for r in g])),
+                   "dense_end_min": min(r["end"] for r in g), "dense_end_max": max(r["end"] for r in g),
+                   "dense_last3": float(np.mean([r["last3"] for r in g]))} for name, g in groups.items()}
+
+
+def table_summary(result: dict) -> str:
+    head = (f"{'variant':<16} {'runs':>4} {'mean steps':>10} {'dense AbsRel at the end: mean':>30} "
+            f"{'lowest':>7} {'highest':>7} {'mean of last-3 medians':>23}")
+    lines = ["over the repeats (each variant's runs):", head, "-" * len(head)]
+    for name, g in summary(result).items():
+        lines.append(f"{name:<16} {g['runs']:>4d} {g['steps']:>10.0f} {g['dense_end']:>30.3f} "
+                     f"{g['dense_end_min']:>7.3f} {g['dense_end_max']:>7.3f} {g['dense_last3']:>23.3f}")
+    return "\n".join(lines)
+
+
 def at_equal_steps(result: dict) -> tuple[int, dict[str, dict]]:
     """The variants compared at equal steps as well as equal minutes (the machine is shared, so the
     minutes a step takes vary): S = the fewest steps any variant reached, and for each variant its
@@ -249,6 +284,8 @@ def parser(doc: str = __doc__) -> argparse.ArgumentParser:
     p.add_argument("--val-scenes", type=int, default=4)
     p.add_argument("--val-frames", type=int, default=8)
     p.add_argument("--variants", default="full,depth_only,no_stst,no_sam,no_dm,no_curvature")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="train every variant this many times, interleaved (full, depth_only, full, ...)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training (the machine's cores)")
     p.add_argument("--shards-dir", default=str(REPO_ROOT / "bench" / "learning-shards"))
     p.add_argument("--runs-dir", default=str(REPO_ROOT / "bench" / "learning-runs"))
@@ -272,7 +309,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"benchmark_learning: --{x} {getattr(args, x)} must be a multiple of 32", file=sys.stderr)
             return 2
     torch.set_num_threads(args.threads)
+    if args.repeats < 1:
+        print(f"benchmark_learning: --repeats {args.repeats} must be >= 1", file=sys.stderr)
+        return 2
     variants = [variant_overrides(v.strip()) for v in args.variants.split(",") if v.strip()]
+    names = [name for name, _ in variants]
+    if len(set(names)) < len(names):
+        # two runs of one name would share a JSON entry and a run folder, which the trainer refuses the second time
+        twice = ", ".join(sorted({n for n in names if names.count(n) > 1}))
+        print(f"benchmark_learning: --variants names a variant twice ({twice}); use --repeats to train one "
+              f"several times", file=sys.stderr)
+        return 2
+    runs = [(name if r == 1 else f"{name}.{r}", name, r, over)
+            for r in range(1, args.repeats + 1) for name, over in variants]
     size = f"{args.height}x{args.width}"
     shards = (Path(args.shards_dir) / f"{size}-train{args.train_seed}x{args.train_scenes}x{args.train_frames}"
               f"-val{args.val_seed}x{args.val_scenes}x{args.val_frames}")
@@ -292,13 +341,13 @@ def main(argv: list[str] | None = None) -> int:
                          "train_pairs": args.train_scenes * args.train_frames,
                          "val_pairs": args.val_scenes * args.val_frames, "threads": args.threads,
                          "recipe": str(RECIPE.relative_to(REPO_ROOT)), "extra": args.set, "started": stamp,
-                         "motion_baselines": baselines},
+                         "repeats": args.repeats, "motion_baselines": baselines},
               "variants": {}}
     json_path = Path(args.json)
     plot_path = Path(args.plot) if args.plot else json_path.with_suffix(".png")
-    for name, over in variants:
+    for key, name, repeat, over in runs:
         extra = [tok for kv in args.set for tok in ("--set", kv)]
-        tokens = ["--data.shards", str(shards), "--runs_dir", args.runs_dir, "--run", f"{stamp}-{name}",
+        tokens = ["--data.shards", str(shards), "--runs_dir", args.runs_dir, "--run", f"{stamp}-{key}",
                   # a time budget, not an epoch count: the schedule spans the run the budget allows
                   "--set", f"train.max_minutes={args.minutes}", "--set", f"eval.every_minutes={eval_minutes}",
                   "--set", "eval.every_steps=0", "--set", "eval.at_start=true", "--set", "checkpoint.every_steps=0",
@@ -309,14 +358,14 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as e:
             print(f"benchmark_learning: variant {name}: config error: {e}", file=sys.stderr)
             return 2
-        print(f"\n=== variant {name}: {' '.join(over) or '(the recipe as shipped)'}", flush=True)
+        print(f"\n=== variant {key}: {' '.join(over) or '(the recipe as shipped)'}", flush=True)
         res = run(cfg)
-        result["variants"][name] = {"overrides": over, "steps": res.step, "run_dir": str(res.run_dir),
-                                    "points": read_points(Path(res.run_dir))}
+        result["variants"][key] = {"variant": name, "repeat": repeat, "overrides": over, "steps": res.step,
+                                   "run_dir": str(res.run_dir), "points": read_points(Path(res.run_dir))}
         if res.signal is not None:
             # The operator's SIGTERM stopped this variant's training (checkpoint saved): it stops the
             # benchmark too, with what was measured so far written and marked as cut short.
-            result["variants"][name]["stopped_by_signal"] = res.signal
+            result["variants"][key]["stopped_by_signal"] = res.signal
         json_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = json_path.with_name(json_path.name + ".tmp")
         tmp.write_text(json.dumps(result, indent=1))
@@ -324,9 +373,11 @@ def main(argv: list[str] | None = None) -> int:
         plot(result, plot_path)
         if res.signal is not None:
             print("\n" + table(result) + "\n\n" + table_equal_steps(result))
-            print(f"\nbenchmark_learning: signal {res.signal} during variant {name}: stopped, the variants "
+            print(f"\nbenchmark_learning: signal {res.signal} during variant {key}: stopped, the variants "
                   f"after it not run; wrote {json_path}", file=sys.stderr)
             return 128 + int(res.signal)
     print("\n" + table(result) + "\n\n" + table_equal_steps(result))
+    if args.repeats > 1:
+        print("\n" + table_summary(result))
     print(f"\nwrote {json_path} and {plot_path}")
     return 0
