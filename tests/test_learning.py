@@ -232,15 +232,17 @@ def test_equal_steps_comparison_takes_each_variants_evaluation_at_the_common_ste
     text = table_equal_steps(result)
     assert "step 250" in text and "0.500" in text and "0.450" in text and "0.300" not in text
 
+
 def test_repeats_interleave_the_variants_each_run_in_its_own_folder_and_the_summary_averages_them(
         tmp_path, monkeypatch, capsys):
     """--repeats 2 of two variants: the trainer is called full, depth_only, full, depth_only (the machine's
     speed drifts, so one variant's repeats back to back would give it another hour), each time with a
     run name of its own (the trainer refuses a run folder that exists, so a shared one would end the
-    benchmark after the first run); the JSON keys are NAME, NAME.2; the summary's figures are the closed-form mean, lowest and highest of the runs' ends and the mean
-    of their last-three medians.  A name given twice in --variants is refused (exit 2).  The trainer is
-    replaced by one that writes the evaluation files a run writes (the orchestration is under test;
-    the real trainer is in the test above)."""
+    benchmark after the first run); the JSON keys are NAME, NAME.2; the summary's figures are the
+    closed-form mean, lowest and highest of the runs' ends and the mean of their last-three medians.
+    A name given twice in --variants is refused (exit 2).  The trainer is replaced by one that writes
+    the evaluation files a run writes (the orchestration is under test; the real trainer is in the
+    test above)."""
     import types
 
     sys.path.insert(0, str(REPO / "jobs"))
