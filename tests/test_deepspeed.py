@@ -4,13 +4,12 @@ on two gloo processes with ranks in sync and the same update as one process on
 the union of their data.  (The accelerate + DeepSpeed path needs a GPU.)"""
 import json
 import os
-import socket
-import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
 import pytest
+from ranks import free_port, run_launch
 
 REPO = Path(__file__).resolve().parents[1]
 DS_DIR = REPO / "jobs" / "configs" / "deepspeed"
@@ -64,8 +63,13 @@ def test_deepspeed_config_rejects_broken_batch_arithmetic(monkeypatch):
 
 _WORKER = textwrap.dedent(r'''
     import json, os, sys
-    import torch, deepspeed
+    import torch, deepspeed, deepspeed.ops
     torch.set_num_threads(1)
+    # On a CPU accelerator DeepSpeed's comm backend JIT-compiles a shared-memory allreduce kernel
+    # (deepspeed_shm_comm) at start.  No GPU run takes that path (gloo reduces without it here), and a
+    # compile killed midway leaves torch's extension lock behind, on which every later launch waits
+    # forever (CI, stop 26: a slow-tier run killed during the compile, then a 20-minute hang).
+    deepspeed.ops.__compatible_ops__["deepspeed_shm_comm"] = False
     deepspeed.init_distributed(dist_backend="gloo")
     rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
     out_dir, shipped = sys.argv[1], json.loads(open(sys.argv[2]).read())
@@ -135,12 +139,6 @@ _WORKER = textwrap.dedent(r'''
 ''')
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow  # two DeepSpeed processes (about a minute): CI's slow tier
 def test_zero2_two_cpu_processes(tmp_path):
     """ZeRO-2 through deepspeed.initialize on 2 gloo processes, each with its own data.
@@ -159,14 +157,19 @@ def test_zero2_two_cpu_processes(tmp_path):
     (tmp_path / "shipped.json").write_text(json.dumps(shipped))
     script = tmp_path / "ds_worker.py"
     script.write_text(_WORKER)
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    # Anything DeepSpeed would JIT-compile goes to a folder of this test's own, never a shared cache
+    # where another run's stale lock could wait.
+    extensions = tmp_path / "torch_extensions"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO), TORCH_EXTENSIONS_DIR=str(extensions))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), str(script), str(tmp_path), str(tmp_path / "shipped.json")]
+           "--master_port", str(free_port()), str(script), str(tmp_path), str(tmp_path / "shipped.json")]
     # a deadline against a hang, not a speed limit: 207 s measured beside a CPU hog (load 10 on 2 cores)
-    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200)
+    rc = run_launch(cmd, tmp_path, env, tmp_path / "launcher.log", deadline_s=900)
     files = [tmp_path / f"rank{r}.json" for r in range(2)]
     if not all(f.is_file() for f in files):
-        pytest.fail(f"ranks did not finish (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")
+        pytest.fail(f"ranks did not finish (rc {rc}; None: ended at the deadline):\n{(tmp_path / 'launcher.log').read_text()[-8000:]}")
+    built = sorted(p.name for p in extensions.glob("*")) if extensions.is_dir() else []
+    assert not built, f"DeepSpeed JIT-compiled {built} on CPU: a compile killed midway hangs later launches"
     r0, r1 = (json.loads(f.read_text()) for f in files)
     for name in ("fp32", "shipped"):
         assert r0[name]["zero_stage"] == 2

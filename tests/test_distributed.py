@@ -14,7 +14,6 @@ so the exit code alone is not the verdict.
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -22,6 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
+from ranks import end_tree, free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -89,12 +89,6 @@ _SCRIPT = textwrap.dedent(r'''
 ''')
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _build(root: Path, split: str, samples: int) -> None:
     from pipeline.sources.synthetic import SyntheticWorld
     from pipeline.writer import write_shards
@@ -117,7 +111,7 @@ def _env() -> dict:
 def _launch(tmp_path, script, out, overrides, env, park_rank=None):
     env = dict(env, **({"PARK_RANK": str(park_rank)} if park_rank is not None else {}))
     cmd = [str(Path(sys.executable).parent / "accelerate"), "launch", "--config_file",
-           str(REPO / "jobs/configs/accelerate/cpu_2proc.yaml"), "--main_process_port", str(_free_port()),
+           str(REPO / "jobs/configs/accelerate/cpu_2proc.yaml"), "--main_process_port", str(free_port()),
            str(script), str(out), str(REPO / "jobs/configs/synthetic.yaml"), *overrides]
     log = open(out / "launcher.log", "w")
     return subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT, text=True,
@@ -126,9 +120,9 @@ def _launch(tmp_path, script, out, overrides, env, park_rank=None):
 
 def _kill_all(proc, out, script):
     """What is left of a launch: the launcher and each rank with its DataLoader workers (torch starts
-    every rank in its own session).  Only processes still running this test's script are touched."""
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGKILL)
+    every rank in its own session).  Ranks that outlived the launcher are found by the PIDs they wrote;
+    only processes still running this test's script are touched."""
+    end_tree(proc)
     for f in [out / f"pid{r}" for r in range(2) if (out / f"pid{r}").is_file()]:
         pid = int(f.read_text())
         try:

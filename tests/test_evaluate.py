@@ -11,8 +11,6 @@ import importlib.util
 import json
 import os
 import shutil
-import socket
-import subprocess
 import sys
 from pathlib import Path
 
@@ -22,6 +20,7 @@ import torch
 
 from pipeline.train.config import load_config
 from pipeline.train.evaluate import EvalSpec, evaluate, flip_post_process
+from ranks import free_port, run_launch
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 96
@@ -275,12 +274,6 @@ def test_evaluate_job_equals_the_in_loop_evaluation_and_is_linked_to_its_run(tra
     assert eval_id in [r.info.run_id for r in found]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow  # an accelerate launch of two processes: CI's slow tier
 def test_evaluate_job_under_two_processes_equals_one(trained, tmp_path):
     one = tmp_path / "one"
@@ -290,13 +283,13 @@ def test_evaluate_job_under_two_processes_equals_one(trained, tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("ACCELERATE_") and k != "MLFLOW_TRACKING_URI"}
     env.update(PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
     cmd = [str(Path(sys.executable).parent / "accelerate"), "launch", "--config_file",
-           str(REPO / "jobs/configs/accelerate/cpu_2proc.yaml"), "--main_process_port", str(_free_port()),
+           str(REPO / "jobs/configs/accelerate/cpu_2proc.yaml"), "--main_process_port", str(free_port()),
            str(REPO / "jobs" / "evaluate.py"), "--run", str(trained["run_dir"]), "--shards", str(trained["shards"]),
            "--out", str(two), "--num-workers", "0", "--no-mlflow", "--no-progress"]
-    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    rc = run_launch(cmd, tmp_path, env, tmp_path / "launcher.log", deadline_s=600)  # against a hang
     # judged by what rank 0 wrote (TOOLCHAIN.md: a few 2-process runs abort at exit after their work)
     if not (two / "metrics.json").is_file():
-        pytest.fail(f"no report (rc {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}")
+        pytest.fail(f"no report (rc {rc}; None: ended at the deadline):\n{(tmp_path / 'launcher.log').read_text()[-8000:]}")
     a, b = (json.loads((d / "metrics.json").read_text()) for d in (one, two))
     assert b["world_size"] == 2 and a["world_size"] == 1
     assert b["samples"] == a["samples"] == 3  # 2 + 1 across the ranks, each once
