@@ -1,0 +1,68 @@
+"""jobs/benchmark_data.py stopped mid-measurement, as an operator or a scheduler stops it.
+
+The benchmark starts processes of three kinds: the loader's DataLoader workers, the forked
+processes of the decode and encode limits (``pipeline.procs.die_with_parent``), and the shard
+builder's workers.  Stopped by SIGTERM it must end them, remove its temporary folder and exit
+143; killed with kill -9 its children must still end (the kernel's parent-death signal, torch's
+worker watchdog).  The processes are the real ones, found by psutil.  (The JSON's fields are
+checked by tests/test_loader.py's smoke test.)
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+JOB = REPO / "jobs" / "benchmark_data.py"
+
+
+def _gone(p: psutil.Process) -> bool:
+    try:
+        return p.status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+@pytest.mark.parametrize("part,sig", [("loader", "SIGTERM"), ("loader", "SIGKILL"), ("builder", "SIGKILL")])
+def test_the_benchmark_stopped_mid_measurement_leaves_no_process(tmp_path, part, sig):
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = dict(os.environ, OMP_NUM_THREADS="1", TMPDIR=str(tmp))
+    # small images, many repeats: the benchmark is measuring, with children, when it is stopped
+    cmd = [sys.executable, str(JOB), "--parts", part, "--height", "64", "--width", "96", "--unique", "2",
+           "--samples", "16", "--samples-per-shard", "2", "--builder-samples", "8", "--workers", "2",
+           "--repeats", "100000"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    seen: dict[int, psutil.Process] = {}
+    try:
+        parent = psutil.Process(proc.pid)
+        deadline = time.monotonic() + 240
+        alive: list[psutil.Process] = []
+        # past the first measurement's processes (they come and go per measurement), stopped while some run
+        while len(seen) < 4 or not alive:
+            assert proc.poll() is None and time.monotonic() < deadline, (len(seen), proc.stderr.read()[-2000:])
+            alive = parent.children(recursive=True)
+            for c in alive:
+                seen.setdefault(c.pid, c)
+            time.sleep(0.05)
+        os.kill(proc.pid, getattr(signal, sig))
+        rc = proc.wait(timeout=60)
+        assert rc == (143 if sig == "SIGTERM" else -signal.SIGKILL), (rc, proc.stderr.read()[-2000:])
+        deadline = time.monotonic() + 30  # torch's worker watchdog looks at its parent every 5 s
+        while not all(_gone(p) for p in alive):
+            assert time.monotonic() < deadline, f"processes left after {sig}: {[p.pid for p in alive if not _gone(p)]}"
+            time.sleep(0.2)
+        if sig == "SIGTERM":
+            assert list(tmp.iterdir()) == [], "the temporary folder was not removed"
+    finally:
+        for p in [*seen.values(), psutil.Process(proc.pid) if proc.poll() is None else None]:
+            if p is not None and not _gone(p):
+                p.kill()
+        proc.wait()
