@@ -19,15 +19,10 @@ from pathlib import Path
 import psutil
 import pytest
 
+from processes import gone
+
 REPO = Path(__file__).resolve().parents[1]
 JOB = REPO / "jobs" / "benchmark_data.py"
-
-
-def _gone(p: psutil.Process) -> bool:
-    try:
-        return p.status() == psutil.STATUS_ZOMBIE
-    except psutil.NoSuchProcess:
-        return True
 
 
 @pytest.mark.parametrize("part,sig", [("loader", "SIGTERM"), ("loader", "SIGKILL"), ("builder", "SIGKILL")])
@@ -56,13 +51,15 @@ def test_the_benchmark_stopped_mid_measurement_leaves_no_process(tmp_path, part,
         rc = proc.wait(timeout=60)
         assert rc == (143 if sig == "SIGTERM" else -signal.SIGKILL), (rc, proc.stderr.read()[-2000:])
         deadline = time.monotonic() + 30  # torch's worker watchdog looks at its parent every 5 s
-        while not all(_gone(p) for p in alive):
-            assert time.monotonic() < deadline, f"processes left after {sig}: {[p.pid for p in alive if not _gone(p)]}"
+        while not all(gone(p) for p in alive):
+            assert time.monotonic() < deadline, f"processes left after {sig}: {[p.pid for p in alive if not gone(p)]}"
             time.sleep(0.2)
         if sig == "SIGTERM":
             assert list(tmp.iterdir()) == [], "the temporary folder was not removed"
     finally:
-        for p in [*seen.values(), psutil.Process(proc.pid) if proc.poll() is None else None]:
-            if p is not None and not _gone(p):
+        if proc.poll() is None:
+            proc.kill()
+        for p in seen.values():
+            if not gone(p):
                 p.kill()
         proc.wait()

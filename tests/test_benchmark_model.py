@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from processes import gone
+
 REPO = Path(__file__).resolve().parents[1]
 JOB = REPO / "jobs" / "benchmark_model.py"
 ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -116,12 +118,6 @@ def test_a_measuring_child_ends_with_the_benchmark(sig):
         os.kill(proc.pid, getattr(signal, sig))
         rc = proc.wait(timeout=60)
         assert rc == (143 if sig == "SIGTERM" else -signal.SIGKILL), (rc, proc.stderr.read()[-2000:])
-
-        def gone(p):
-            try:
-                return p.status() == psutil.STATUS_ZOMBIE
-            except psutil.NoSuchProcess:
-                return True
 
         deadline = time.monotonic() + 30
         while not all(gone(w) for w in workers):

@@ -9,7 +9,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from ranks import free_port, run_launch
+from processes import free_port, run_launch
 
 REPO = Path(__file__).resolve().parents[1]
 DS_DIR = REPO / "jobs" / "configs" / "deepspeed"

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ranks import end_tree, free_port
+from processes import child_env, end_tree, free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -101,13 +101,6 @@ def _build(root: Path, split: str, samples: int) -> None:
                  samples_per_shard=1, progress=False)
 
 
-def _env() -> dict:
-    """The ranks' environment: this one without a tracking URI or accelerate settings of its own."""
-    env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI",) and not k.startswith("ACCELERATE_")}
-    env.update(PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
-    return env
-
-
 def _launch(tmp_path, script, out, overrides, env, park_rank=None):
     env = dict(env, **({"PARK_RANK": str(park_rank)} if park_rank is not None else {}))
     cmd = [str(Path(sys.executable).parent / "accelerate"), "launch", "--config_file",
@@ -130,7 +123,6 @@ def _kill_all(proc, out, script):
                 os.killpg(pid, signal.SIGKILL)
         except (FileNotFoundError, ProcessLookupError, PermissionError):
             pass
-    proc.wait(timeout=60)
 
 
 def _ranks(proc, out):
@@ -155,7 +147,7 @@ def test_two_process_ddp_run_stopped_by_sigterm_on_one_rank_then_resumed(tmp_pat
         "--eval.every_steps", "2", "--eval.num_vis", "1",
         "--checkpoint.every_steps", "2", "--checkpoint.keep_last", "1",
     ]
-    env = _env()
+    env = child_env()
     ckpts = tmp_path / "runs" / "synthetic" / "ddp" / "checkpoints"
 
     # -- launch 1: rank 1 parks in its first step; SIGTERM to rank 1 alone ----------------------------
@@ -255,7 +247,7 @@ def test_two_process_ddp_trains_when_nothing_trains_the_pose_net(tmp_path, overr
             "--data.num_workers", "0", "--data.val_num_workers", "0", "--train.epochs", "2",
             "--train.log_every", "1", "--train.progress_bar", "false", "--schedule.warmup_epochs", "0.5",
             "--eval.every_steps", "0", "--eval.num_vis", "0", "--checkpoint.every_steps", "0", *overrides]
-    env = _env()
+    env = child_env()
     out = tmp_path / "out"
     out.mkdir()
     proc = _launch(tmp_path, script, out, args, env)

@@ -20,7 +20,7 @@ import torch
 
 from pipeline.train.config import load_config
 from pipeline.train.evaluate import EvalSpec, evaluate, flip_post_process
-from ranks import free_port, run_launch
+from processes import child_env, free_port, run_launch
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 96
@@ -280,8 +280,7 @@ def test_evaluate_job_under_two_processes_equals_one(trained, tmp_path):
     assert _job("evaluate").main(["--run", str(trained["run_dir"]), "--shards", str(trained["shards"]),
                                   "--out", str(one), "--num-workers", "0", "--no-mlflow", "--no-progress"]) == 0
     two = tmp_path / "two"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("ACCELERATE_") and k != "MLFLOW_TRACKING_URI"}
-    env.update(PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true")
+    env = child_env()
     cmd = [str(Path(sys.executable).parent / "accelerate"), "launch", "--config_file",
            str(REPO / "jobs/configs/accelerate/cpu_2proc.yaml"), "--main_process_port", str(free_port()),
            str(REPO / "jobs" / "evaluate.py"), "--run", str(trained["run_dir"]), "--shards", str(trained["shards"]),

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -25,7 +24,8 @@ from pathlib import Path
 
 import psutil
 import pytest
-from train_jobs import STARTED, TrainJob, job_env, kill_started, process_tree
+from processes import child_env, free_port, process_tree
+from train_jobs import STARTED, TrainJob, kill_started
 
 REPO = Path(__file__).resolve().parents[1]
 MLFLOW = Path(sys.executable).with_name("mlflow")
@@ -46,12 +46,6 @@ def world(tmp_path_factory, synthetic_shards):
     return root
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Server:
     """``mlflow server`` on 127.0.0.1 (sqlite store, local artifacts), in its own process group
     (it spawns about ten processes); ``kill`` ends the whole group with SIGKILL, as a lost host would."""
@@ -68,7 +62,7 @@ class Server:
             [str(MLFLOW), "server", "--backend-store-uri", f"sqlite:///{self.folder / 'mlflow.db'}",
              "--artifacts-destination", str(self.folder / "artifacts"), "--host", "127.0.0.1",
              "--port", str(self.port), "--workers", "1"],
-            cwd=self.folder, env=job_env(), stdout=log, stderr=log, start_new_session=True)
+            cwd=self.folder, env=child_env(), stdout=log, stderr=log, start_new_session=True)
         STARTED.append(self.proc)
         t0 = time.monotonic()  # a start-up deadline, generous for a loaded machine
         while True:
@@ -390,7 +384,7 @@ def small_checkpoint(tmp_path_factory):
 def _start(tmp_path, script, *args, park=None) -> tuple[subprocess.Popen, Path]:
     (tmp_path / "jobwrap.py").write_text(_JOB_WRAPPER)
     marker = tmp_path / "parked"
-    env = job_env(PARK_MARKER=str(marker), PARK_BATCH=str(-1 if park is None else park),
+    env = child_env(PARK_MARKER=str(marker), PARK_BATCH=str(-1 if park is None else park),
                   MLFLOW_TRACKING_URI=f"sqlite:///{tmp_path / 'mlflow.db'}")
     with open(tmp_path / "job.log", "w") as log:
         proc = subprocess.Popen([sys.executable, str(tmp_path / "jobwrap.py"), str(REPO / "jobs" / script), *args],

@@ -24,6 +24,8 @@ from pathlib import Path
 import psutil
 import pytest
 
+from processes import child_env, process_tree
+
 REPO = Path(__file__).resolve().parents[1]
 
 WRAPPER = textwrap.dedent(r'''
@@ -75,21 +77,6 @@ def kill_started() -> None:
             proc.wait(timeout=60)
 
 
-def job_env(**extra) -> dict:
-    """This process's environment without the accelerate/MLflow settings of the caller, one thread."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("ACCELERATE_", "MLFLOW_"))}
-    env.update(PYTHONPATH=str(REPO), OMP_NUM_THREADS="1", MLFLOW_DISABLE_TELEMETRY="true", **extra)
-    return env
-
-
-def process_tree(pid: int) -> list[psutil.Process]:
-    try:
-        p = psutil.Process(pid)
-        return [p, *p.children(recursive=True)]
-    except psutil.NoSuchProcess:
-        return []
-
-
 class TrainJob:
     """One launch of ``jobs/train_synthetic.py ARGS`` through :data:`WRAPPER` (written to ``wrapper``),
     in its own session, with ``cwd`` as its working folder and its output in ``cwd/<name>.out|.err``."""
@@ -100,7 +87,7 @@ class TrainJob:
             wrapper.write_text(WRAPPER)
         self.marker = cwd / f"{name}.parked"
         self.out, self.err = cwd / f"{name}.out", cwd / f"{name}.err"
-        env = job_env(MLFLOW_TRACKING_URI=uri, PARK_MARKER=str(self.marker), PARK_AT=",".join(map(str, park_at)))
+        env = child_env(MLFLOW_TRACKING_URI=uri, PARK_MARKER=str(self.marker), PARK_AT=",".join(map(str, park_at)))
         if raise_at is not None:
             env["RAISE_AT"] = str(raise_at)
         if fsize_limit is not None:
