@@ -21,10 +21,15 @@ import torch
 
 from semismd.geometry import matrix_to_axis_angle
 
-__all__ = ["DEPTH_METRICS", "POSE_METRICS", "depth_errors", "pose_errors", "DepthMetricAccumulator"]
+__all__ = ["DEPTH_METRICS", "POSE_METRICS", "POSE_SPREADS", "depth_errors", "pose_errors", "DepthMetricAccumulator"]
 
 DEPTH_METRICS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 POSE_METRICS = ("trans_err_m", "rot_err_deg")
+#: How much the predicted and the true translations vary over the samples (metres, the RMS distance
+#: from their own mean): a pose net that predicts one motion for every input scores 0, whatever its
+#: error (measured: a trained net whose error equalled the constant-mean predictor's predicted the
+#: same 0.92 m for every held-out pair).
+POSE_SPREADS = ("pred_spread_m", "true_spread_m")
 
 _FIXED_POINT = 2**24
 _INT64_SAFE = 2**62
@@ -119,6 +124,8 @@ class DepthMetricAccumulator:
         self.sums_med = torch.zeros(n, m, dtype=torch.int64)      # median-scaled variant
         self.pose_sums = torch.zeros(len(POSE_METRICS), dtype=torch.int64)
         self.pose_count = torch.zeros(1, dtype=torch.int64)
+        # sum of t and of |t|^2 of the predicted (0:4) and the true (4:8) translations, fixed point
+        self.pose_moments = torch.zeros(8, dtype=torch.int64)
         self.skipped_images = torch.zeros(1, dtype=torch.int64)   # images with no valid LiDAR pixel
 
     # -- accumulation --------------------------------------------------------------------------------
@@ -157,22 +164,27 @@ class DepthMetricAccumulator:
         self._check_overflow()
 
     def update_pose(self, T_pred: torch.Tensor, T_gt: torch.Tensor) -> None:
-        """Add the pose errors of T_pred vs T_gt [B,4,4] (see :func:`pose_errors`)."""
+        """Add the pose errors of T_pred vs T_gt [B,4,4] (see :func:`pose_errors`), and the moments of
+        both translations (for :data:`POSE_SPREADS`)."""
         e = pose_errors(T_pred, T_gt)
         self.pose_sums += _to_fixed(torch.stack([e[k].sum() for k in POSE_METRICS]).cpu())
+        moments = [torch.cat([t.sum(0), (t * t).sum().reshape(1)])
+                   for t in (T_pred.detach().double()[:, :3, 3], T_gt.detach().double()[:, :3, 3])]
+        self.pose_moments += _to_fixed(torch.cat(moments).cpu())
         self.pose_count += T_pred.shape[0]
         self._check_overflow()
 
     def _check_overflow(self) -> None:
         for name, t in (("depth sums", self.sums), ("median-scaled sums", self.sums_med),
-                        ("pose sums", self.pose_sums)):
+                        ("pose sums", self.pose_sums), ("pose moments", self.pose_moments)):
             if bool((t.abs() > _INT64_SAFE).any()):
                 raise OverflowError(f"DepthMetricAccumulator: {name} exceed the fixed-point range "
                                     f"(per-image errors are absurdly large)")
 
     # -- distributed state ---------------------------------------------------------------------------
     def _parts(self) -> list[torch.Tensor]:
-        return [self.sums, self.counts, self.sums_med, self.pose_sums, self.pose_count, self.skipped_images]
+        return [self.sums, self.counts, self.sums_med, self.pose_sums, self.pose_count, self.pose_moments,
+                self.skipped_images]
 
     def state_tensor(self) -> torch.Tensor:
         """All sums and counts as one flat int64 tensor (sum it over ranks, then load it)."""
@@ -235,10 +247,18 @@ class DepthMetricAccumulator:
         return out
 
     def compute_pose(self) -> dict[str, float]:
-        """{"trans_err_m", "rot_err_deg": mean over samples, "count": samples}."""
+        """{"trans_err_m", "rot_err_deg": mean over samples; "pred_spread_m", "true_spread_m": the RMS
+        distance of the predicted / true translations from their own mean over the samples, metres
+        (``sqrt(E|t|^2 - |E t|^2)``); "count": samples}."""
         c = int(self.pose_count)
         res = {k: (int(self.pose_sums[j]) / _FIXED_POINT / c if c else float("nan"))
                for j, k in enumerate(POSE_METRICS)}
+        for k, m in zip(POSE_SPREADS, self.pose_moments.reshape(2, 4)):
+            if not c:
+                res[k] = float("nan")
+                continue
+            mean = [int(v) / _FIXED_POINT / c for v in m[:3]]
+            res[k] = math.sqrt(max(int(m[3]) / _FIXED_POINT / c - sum(v * v for v in mean), 0.0))
         res["count"] = c
         return res
 

@@ -154,6 +154,11 @@ def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_module
         assert pts[-1]["dense_abs_rel"] == last["val_dense/all/abs_rel"] != last["val/all/abs_rel"]
         assert pts[-1]["dense_a1"] == last["val_dense/all/a1"]
         assert pts[-1]["trans_cm"] == pytest.approx(100 * last["val/pose/trans_err_m"])
+        # how much the predictions vary over the pairs: none for the untrained net (it predicts no
+        # motion for every pair); the truth's spread is the same pairs' at every evaluation
+        assert pts[0]["spread_cm"] == pytest.approx(0.0, abs=1e-3)
+        assert pts[-1]["spread_cm"] == pytest.approx(100 * last["val/pose/pred_spread_m"])
+        assert pts[-1]["true_spread_cm"] == pytest.approx(pts[0]["true_spread_cm"]) and pts[0]["true_spread_cm"] > 10
         # the training pairs' pose error: none before the first step, the trainer's mean after
         train_pose = json.loads(files[-1].read_text())["train_pose"]
         assert pts[0]["train_trans_cm"] is None and pts[-1]["train_trans_cm"] == pytest.approx(

@@ -205,6 +205,35 @@ def test_pose_errors_hand_computed():
     assert p["rot_err_deg"] == pytest.approx(5.0, abs=1e-7)
 
 
+def test_pose_spreads_against_numpy_and_zero_for_a_constant_prediction():
+    """``pred_spread_m`` / ``true_spread_m``: the RMS distance of the translations from their own mean
+    (numpy on the same vectors), accumulated over two updates and summed over two "ranks" by the
+    state tensor.  Catches the mean not subtracted (a constant 1 m prediction would score 1 m, not
+    0), the true and predicted moments swapped, a spread taken per update instead of over all."""
+    rng = np.random.default_rng(3)
+    t_true = rng.normal([1.0, 0.0, 0.0], [0.5, 0.1, 0.02], (7, 3))
+    t_pred = rng.normal([0.9, 0.1, 0.0], [0.2, 0.05, 0.01], (7, 3))
+    mats = [geo.pose_vec_to_mat(torch.zeros(len(t), 3, dtype=torch.float64), torch.from_numpy(t)) for t in (t_pred, t_true)]
+    ranks = [DepthMetricAccumulator(CAMS, 0.1, 80.0) for _ in range(2)]
+    for acc, sl in ((ranks[0], slice(0, 3)), (ranks[1], slice(3, 5)), (ranks[1], slice(5, 7))):
+        acc.update_pose(mats[0][sl], mats[1][sl])
+    acc = DepthMetricAccumulator(CAMS, 0.1, 80.0)
+    acc.load_state_tensor(ranks[0].state_tensor() + ranks[1].state_tensor())
+    p = acc.compute_pose()
+
+    def rms(t):
+        return float(np.sqrt(np.mean(np.sum((t - t.mean(0)) ** 2, axis=1))))
+
+    assert p["count"] == 7
+    assert p["pred_spread_m"] == pytest.approx(rms(t_pred), abs=1e-6)
+    assert p["true_spread_m"] == pytest.approx(rms(t_true), abs=1e-6)
+    const = DepthMetricAccumulator(CAMS, 0.1, 80.0)
+    const.update_pose(geo.pose_vec_to_mat(torch.zeros(7, 3, dtype=torch.float64),
+                                          torch.tensor([[0.92, 0.0, 0.0]], dtype=torch.float64).repeat(7, 1)), mats[1])
+    assert const.compute_pose()["pred_spread_m"] == pytest.approx(0.0, abs=1e-3)
+    assert math.isnan(DepthMetricAccumulator(CAMS, 0.1, 80.0).compute_pose()["pred_spread_m"])
+
+
 def test_load_state_tensor_rejects_mismatch():
     acc = DepthMetricAccumulator(CAMS, 0.1, 80.0)
     with pytest.raises(ValueError, match="int64"):

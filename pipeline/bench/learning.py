@@ -24,7 +24,9 @@ mean of the median of the last three evaluations.
 
 JSON: ``{"config": {..., "motion_baselines": {"mean"|"zero": {"train_cm", "val_cm"}}}, "variants": {name: {"variant", "repeat", "overrides": [...], "steps": ..., "points": [{"minutes",
 "step", "abs_rel", "a1" (LiDAR), "dense_abs_rel", "dense_a1" (exact dense depth), "trans_cm",
-"rot_deg" (validation pairs), "train_trans_cm", "train_rot_deg" (training pairs, None at step 0),
+"rot_deg" (validation pairs), "spread_cm", "true_spread_cm" (how much the predicted / true
+translations vary over the validation pairs: 0 for a net that predicts one motion for all),
+"train_trans_cm", "train_rot_deg" (training pairs, None at step 0),
 "cameras": {cam: dense AbsRel}}, ...]}}}``.
 """
 from __future__ import annotations
@@ -112,6 +114,10 @@ def motion_baselines(train_world, val_world) -> dict:
             "zero": {"train_cm": err(tr, 0.0), "val_cm": err(va, 0.0)}}
 
 
+def _cm(metres: float | None) -> float | None:
+    return None if metres is None else 100.0 * metres
+
+
 def read_points(run_dir: Path) -> list[dict]:
     """The evaluation points the trainer wrote to <run>/eval/step-*.json, in step order."""
     points = []
@@ -131,6 +137,8 @@ def read_points(run_dir: Path) -> list[dict]:
             "dense_a1": m.get("val_dense/all/a1"),
             "trans_cm": 100.0 * m["val/pose/trans_err_m"],
             "rot_deg": m["val/pose/rot_err_deg"],
+            "spread_cm": _cm(m.get("val/pose/pred_spread_m")),
+            "true_spread_cm": _cm(m.get("val/pose/true_spread_m")),
             "train_trans_cm": 100.0 * tp["trans_err_m"] if tp else None,
             "train_rot_deg": tp.get("rot_err_deg"),
             "cameras": {c: m[f"{pre}/{c}/abs_rel"] for c in cams},
@@ -188,14 +196,14 @@ def table(result: dict) -> str:
     import numpy as np
 
     head = (f"{'variant':<16} {'steps':>6} {'dense AbsRel':>12} {'dense δ<1.25':>12} {'LiDAR AbsRel':>12} "
-            f"{'LiDAR δ<1.25':>12} {'val t cm':>8} {'train t cm':>10} {'val r °':>7} {'best dense':>10} "
-            f"{'last-3 dense':>12}")
+            f"{'LiDAR δ<1.25':>12} {'val t cm':>8} {'t spread':>8} {'train t cm':>10} {'val r °':>7} "
+            f"{'best dense':>10} {'last-3 dense':>12}")
     lines = [head, "-" * len(head)]
     for key, label in (("mean", "predict mean t"), ("zero", "predict no t")):
         b = (result.get("config") or {}).get("motion_baselines", {}).get(key)
         if b:
             lines.append(f"{label:<16} {'':>6} {'':>12} {'':>12} {'':>12} {'':>12} {b['val_cm']:>8.1f} "
-                         f"{b['train_cm']:>10.1f}")
+                         f"{0.0:>8.1f} {b['train_cm']:>10.1f}")
     first = True
     for name, v in result["variants"].items():
         pts = v["points"]
@@ -204,15 +212,18 @@ def table(result: dict) -> str:
             continue
         if first and pts[0]["step"] == 0:
             p0 = pts[0]
+            if p0.get("true_spread_cm") is not None:
+                lines.append(f"{'true motion':<16} {'':>6} {'':>12} {'':>12} {'':>12} {'':>12} {0.0:>8.1f} "
+                             f"{p0['true_spread_cm']:>8.1f}")
             lines.append(f"{'untrained':<16} {0:>6d} {_f(p0['dense_abs_rel'], '12.3f')} {_f(p0['dense_a1'], '12.3f')} "
-                         f"{p0['abs_rel']:>12.3f} {p0['a1']:>12.3f} {p0['trans_cm']:>8.1f} {'':>10} "
-                         f"{p0['rot_deg']:>7.3f}")
+                         f"{p0['abs_rel']:>12.3f} {p0['a1']:>12.3f} {p0['trans_cm']:>8.1f} "
+                         f"{_f(p0.get('spread_cm'), '8.1f')} {'':>10} {p0['rot_deg']:>7.3f}")
             first = False
         last = pts[-1]
         dense = [p["dense_abs_rel"] for p in pts if p.get("dense_abs_rel") is not None]
         lines.append(f"{name:<16} {last['step']:>6d} {_f(last['dense_abs_rel'], '12.3f')} {_f(last['dense_a1'], '12.3f')} "
                      f"{last['abs_rel']:>12.3f} {last['a1']:>12.3f} {last['trans_cm']:>8.1f} "
-                     f"{_f(last['train_trans_cm'], '10.1f')} {last['rot_deg']:>7.3f} "
+                     f"{_f(last.get('spread_cm'), '8.1f')} {_f(last['train_trans_cm'], '10.1f')} {last['rot_deg']:>7.3f} "
                      f"{_f(min(dense) if dense else None, '10.3f')} "
                      f"{_f(float(np.median(dense[-3:])) if dense else None, '12.3f')}")
     return "\n".join(lines)

@@ -77,17 +77,22 @@ def exact_depth(batch: dict, max_depth: float) -> torch.Tensor:
     return torch.where(d > 0, d, torch.full_like(d, max_depth))
 
 
-def _errors(model: SemiSMD, batches: list[dict]) -> tuple[float, float]:
+def _errors(model: SemiSMD, batches: list[dict]) -> tuple[float, float, float]:
+    """(translation error cm, rotation error °, spread of the predicted translations cm: the RMS
+    distance from their mean, 0 for a net that predicts one motion for every pair)."""
     model.eval()
-    t, r = [], []
+    t, r, pred = [], [], []
     with torch.no_grad():
         for b in batches:
             out = model(b["images"], b["K"], b["E"])
             e = pose_errors(out["T_src_tgt"].double(), true_motion(b))
             t.append(e["trans_err_m"])
             r.append(e["rot_err_deg"])
+            pred.append(out["T_src_tgt"].double()[:, :3, 3])
     model.train()
-    return 100.0 * float(torch.cat(t).mean()), float(torch.cat(r).mean())
+    p = torch.cat(pred)
+    spread = float((p - p.mean(0)).square().sum(1).mean().sqrt())
+    return 100.0 * float(torch.cat(t).mean()), float(torch.cat(r).mean()), 100.0 * spread
 
 
 def _baseline(batches: list[dict], T_const: torch.Tensor) -> tuple[float, float]:
@@ -133,8 +138,9 @@ def run(cfg: PoseAloneConfig, log=print) -> dict:
     def record(step: int, seconds: float) -> None:
         tr, vr = _errors(model, probe), _errors(model, val_b)
         points.append({"step": step, "seconds": seconds, "train_trans_cm": tr[0], "train_rot_deg": tr[1],
-                       "val_trans_cm": vr[0], "val_rot_deg": vr[1]})
-        log(f"step {step:5d}  train {tr[0]:7.1f} cm {tr[1]:6.3f} deg   val {vr[0]:7.1f} cm {vr[1]:6.3f} deg")
+                       "train_spread_cm": tr[2], "val_trans_cm": vr[0], "val_rot_deg": vr[1], "val_spread_cm": vr[2]})
+        log(f"step {step:5d}  train {tr[0]:7.1f} cm {tr[1]:6.3f} deg (spread {tr[2]:5.1f} cm)   "
+            f"val {vr[0]:7.1f} cm {vr[1]:6.3f} deg (spread {vr[2]:5.1f} cm)")
 
     record(0, 0.0)
     clock = 0.0
@@ -161,13 +167,13 @@ def run(cfg: PoseAloneConfig, log=print) -> dict:
 
 def table(result: dict) -> str:
     b = result["baselines"]
-    lines = [f"{'':<22} {'train cm':>9} {'train °':>8} {'val cm':>8} {'val °':>7}"]
+    lines = [f"{'':<22} {'train cm':>9} {'train °':>8} {'val cm':>8} {'val °':>7} {'val spread cm':>13}"]
     for name, key in (("predict the mean", "mean"), ("predict no motion", "zero")):
         lines.append(f"{name:<22} {b[key]['train'][0]:9.1f} {b[key]['train'][1]:8.3f} "
-                     f"{b[key]['val'][0]:8.1f} {b[key]['val'][1]:7.3f}")
+                     f"{b[key]['val'][0]:8.1f} {b[key]['val'][1]:7.3f} {0.0:13.1f}")
     for p in result["points"]:
         lines.append(f"{'step ' + str(p['step']):<22} {p['train_trans_cm']:9.1f} {p['train_rot_deg']:8.3f} "
-                     f"{p['val_trans_cm']:8.1f} {p['val_rot_deg']:7.3f}")
+                     f"{p['val_trans_cm']:8.1f} {p['val_rot_deg']:7.3f} {p['val_spread_cm']:13.1f}")
     return "\n".join(lines)
 
 

@@ -48,7 +48,7 @@ from pipeline.loader import batch_to_device
 from pipeline.fileio import write_atomic
 from pipeline.vis import depth_mosaic, write_png
 from semismd.geometry import odometry_motion
-from semismd.metrics import DEPTH_METRICS, POSE_METRICS, DepthMetricAccumulator
+from semismd.metrics import DEPTH_METRICS, POSE_METRICS, POSE_SPREADS, DepthMetricAccumulator
 
 PREFIX = "val"
 PARTIAL_PREFIX = "val_partial"
@@ -189,7 +189,7 @@ class EvalResult:
             if self.cap_value(i) is not None:
                 out[f"{self.prefix(i)}/max_depth_m"] = float(self.cap_value(i))
         p0 = self.prefix(0)
-        for k in POSE_METRICS:
+        for k in POSE_METRICS + POSE_SPREADS:
             out[f"{p0}/pose/{k}"] = float(self.pose[k])
         out[f"{p0}/pose/samples"] = float(self.pose["count"])
         out[f"{p0}/samples"] = float(self.samples)
@@ -221,7 +221,8 @@ class EvalResult:
             lines.append(f"[{self.dense_prefix(i)}] {self._cap_label(i)}, against the exact dense depth")
             lines.append(c.table)
         lines.append(f"pose vs odometry ({self.pose['count']} samples): translation {self.pose['trans_err_m']:.4f} m, "
-                     f"rotation {self.pose['rot_err_deg']:.4f} deg")
+                     f"rotation {self.pose['rot_err_deg']:.4f} deg, spread predicted {self.pose['pred_spread_m']:.4f} m "
+                     f"/ true {self.pose['true_spread_m']:.4f} m")
         if self.vis_missing:
             lines.append(f"WARNING: no mosaic for the fixed sample(s) {self.vis_missing}: not read in this evaluation")
         return "\n".join(lines)
@@ -250,7 +251,7 @@ class EvalResult:
             "loader_stats": dict(self.loader_stats), "image_size": list(self.image_size) if self.image_size else None,
             "min_depth": self.spec.min_depth, "flip": self.spec.flip, "cameras": list(self.spec.cameras),
             "caps": caps, "dense_caps": dense,
-            "pose": {**{k: _num(self.pose[k]) for k in POSE_METRICS}, "samples": int(self.pose["count"])},
+            "pose": {**{k: _num(self.pose[k]) for k in POSE_METRICS + POSE_SPREADS}, "samples": int(self.pose["count"])},
             "metrics": {k: _num(v) for k, v in self.metrics.items()},
         }
 
@@ -274,7 +275,9 @@ class EvalResult:
                 lines.append(f"| {cam} | " + " | ".join(_fmt(v[k]) for k in DEPTH_METRICS) + f" | {v['count']} |")
             lines.append("")
         lines += [f"Pose against odometry ({self.pose['count']} samples): translation error "
-                  f"{_fmt(self.pose['trans_err_m'])} m, rotation error {_fmt(self.pose['rot_err_deg'])}°", ""]
+                  f"{_fmt(self.pose['trans_err_m'])} m, rotation error {_fmt(self.pose['rot_err_deg'])}°; "
+                  f"spread of the translations over the samples: predicted {_fmt(self.pose['pred_spread_m'])} m, "
+                  f"true {_fmt(self.pose['true_spread_m'])} m (a net that predicts one motion for all scores 0)", ""]
         return "\n".join(lines)
 
 
