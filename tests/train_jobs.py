@@ -132,4 +132,5 @@ class TrainJob:
         self.proc.wait(timeout=60)
 
     def children(self) -> list[psutil.Process]:
-        return psutil.Process(self.proc.pid).children(recursive=True)
+        """Every process below the job's own (``[]`` once it has gone)."""
+        return process_tree(self.proc.pid)[1:]

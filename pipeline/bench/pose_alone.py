@@ -28,11 +28,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pipeline import schema
 from pipeline.loader import collate
 from pipeline.sources.synthetic import SyntheticWorld
 from semismd.geometry import matrix_to_axis_angle, odometry_motion, pose_vec_to_mat
 from semismd.losses import SemiSMDLoss, LossConfig
-from semismd.metrics import pose_errors
+from semismd.metrics import DepthMetricAccumulator, pose_errors
 from semismd.model import ModelConfig, SemiSMD
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -79,20 +80,17 @@ def exact_depth(batch: dict, max_depth: float) -> torch.Tensor:
 
 def _errors(model: SemiSMD, batches: list[dict]) -> tuple[float, float, float]:
     """(translation error cm, rotation error °, spread of the predicted translations cm: the RMS
-    distance from their mean, 0 for a net that predicts one motion for every pair)."""
+    distance from their mean, 0 for a net that predicts one motion for every pair), through the
+    evaluation's own accumulator (``DepthMetricAccumulator.update_pose``)."""
     model.eval()
-    t, r, pred = [], [], []
+    acc = DepthMetricAccumulator(schema.CAMERA_RINGS["synthetic"])
     with torch.no_grad():
         for b in batches:
             out = model(b["images"], b["K"], b["E"])
-            e = pose_errors(out["T_src_tgt"].double(), true_motion(b))
-            t.append(e["trans_err_m"])
-            r.append(e["rot_err_deg"])
-            pred.append(out["T_src_tgt"].double()[:, :3, 3])
+            acc.update_pose(out["T_src_tgt"].double(), true_motion(b))
     model.train()
-    p = torch.cat(pred)
-    spread = float((p - p.mean(0)).square().sum(1).mean().sqrt())
-    return 100.0 * float(torch.cat(t).mean()), float(torch.cat(r).mean()), 100.0 * spread
+    res = acc.compute_pose()
+    return 100.0 * res["trans_err_m"], res["rot_err_deg"], 100.0 * res["pred_spread_m"]
 
 
 def _baseline(batches: list[dict], T_const: torch.Tensor) -> tuple[float, float]:
