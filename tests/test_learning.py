@@ -18,6 +18,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -296,6 +297,51 @@ def test_repeats_interleave_the_variants_each_run_in_its_own_folder_and_the_summ
                                     str(tmp_path / "twice.json")]) == 2
     assert calls == [] and "names a variant twice (full)" in capsys.readouterr().err
 
+
+
+def test_train_lidar_gives_the_training_worlds_a_denser_lidar_and_leaves_validation_and_later_runs_alone(
+        tmp_path, monkeypatch, capsys):
+    """--train-lidar 64x2048: the training shards the trainer is pointed at have LiDAR returns on about
+    64 % of their pixels (counted in the decoded shards, against ~1 % for the default LiDAR), the
+    validation shards keep the default LiDAR, and a later run without the flag in the same --shards-dir
+    trains on the default LiDAR again (a shared folder name would either refuse the second set or,
+    worse, hand a default run the dense one).  A malformed value is refused (exit 2).  The trainer is
+    replaced by one that records its shards (the orchestration is under test)."""
+    import types
+
+    sys.path.insert(0, str(REPO / "jobs"))
+    import benchmark_learning
+    from pipeline.schema import decode_sample
+    from pipeline.train import trainer
+    from pipeline.writer import iter_shard_samples
+
+    seen = []
+
+    def fake_run(cfg):
+        seen.append(Path(cfg.data.shards))
+        run_dir = Path(cfg.runs_dir) / "synthetic" / cfg.run
+        (run_dir / "eval").mkdir(parents=True)
+        return types.SimpleNamespace(step=0, run_dir=run_dir, signal=None)
+
+    def coverage(folder: Path) -> float:
+        pairs = [decode_sample(raw) for t in sorted(folder.glob("shard-*.tar")) for raw in iter_shard_samples(t)]
+        return float(np.mean([(p.depth > 0).mean() for p in pairs]))
+
+    monkeypatch.setattr(trainer, "run", fake_run)
+    common = ["--minutes", "1", "--train-scenes", "1", "--train-frames", "2", "--val-scenes", "1", "--val-frames",
+              "2", "--threads", "1", "--shards-dir", str(tmp_path / "shards"), "--runs-dir", str(tmp_path / "runs"),
+              "--variants", "depth_only", "--set", "tracking.enabled=false"]
+    assert benchmark_learning.main([*common, "--train-lidar", "64x2048", "--json", str(tmp_path / "a.json")]) == 0
+    assert benchmark_learning.main([*common, "--json", str(tmp_path / "b.json")]) == 0
+    dense, default = seen
+    assert dense != default
+    assert coverage(dense / "train") > 0.5 and coverage(default / "train") < 0.03
+    assert coverage(dense / "val") < 0.03 and coverage(default / "val") < 0.03
+    assert json.loads((tmp_path / "a.json").read_text())["config"]["train_lidar"] == [64, 2048]
+    for bad in ("64", "64x0", "axb"):
+        assert benchmark_learning.main([*common, "--train-lidar", bad, "--json", str(tmp_path / "c.json")]) == 2
+        assert "--train-lidar" in capsys.readouterr().err
+    assert len(seen) == 2
 
 # Bounds from the measured values (docstrings) with a margin for the run-to-run swing: AbsRel about
 # 20 % above what was measured, translation 15 % (its swing between evaluations was 2 cm), δ<1.25

@@ -22,7 +22,12 @@ it the other hour.  The first run of a variant keeps its name in the JSON, the l
 gives, per variant over its runs, the mean, lowest and highest dense AbsRel at the end and the
 mean of the median of the last three evaluations.
 
-JSON: ``{"config": {..., "motion_baselines": {"mean"|"zero": {"train_cm", "val_cm"}}}, "variants": {name: {"variant", "repeat", "overrides": [...], "steps": ..., "points": [{"minutes",
+``--train-lidar BEAMSxFIRINGS`` renders the training worlds with a LiDAR of that resolution (its own
+shard folder; the validation worlds keep theirs): ``64x2048`` puts returns on ~64 % of a 64x96 image,
+so the depth loss becomes nearly dense supervision, the ceiling of what the depth network learns in
+the budget when it is told the depth almost everywhere.
+
+JSON: ``{"config": {..., "train_lidar": [beams, firings] or null, "motion_baselines": {"mean"|"zero": {"train_cm", "val_cm"}}}, "variants": {name: {"variant", "repeat", "overrides": [...], "steps": ..., "points": [{"minutes",
 "step", "abs_rel", "a1" (LiDAR), "dense_abs_rel", "dense_a1" (exact dense depth), "trans_cm",
 "rot_deg" (validation pairs), "spread_cm", "true_spread_cm" (how much the predicted / true
 translations vary over the validation pairs: 0 for a net that predicts one motion for all),
@@ -73,13 +78,16 @@ def variant_overrides(spec: str) -> tuple[str, list[str]]:
 
 
 def build_world(out: Path, split: str, scenes: int, frames: int, height: int, width: int, seed: int,
-                per_shard: int, workers: int) -> None:
+                per_shard: int, workers: int, lidar: tuple[int, int] | None = None) -> None:
     """Shards of the synthetic world at ``out`` (kept when a complete set with these arguments is there).
-    Validation worlds carry the exact dense depth (the default for split val)."""
+    Validation worlds carry the exact dense depth (the default for split val).  ``lidar``: (beams,
+    firings per turn) of the world's LiDAR; None: scaled to the image (``default_lidar``)."""
     from pipeline.sources.synthetic import SyntheticWorld
     from pipeline.writer import write_shards
 
-    world = SyntheticWorld(scenes, frames, height, width, seed=seed, split=split)
+    beams, firings = lidar if lidar is not None else (None, None)
+    world = SyntheticWorld(scenes, frames, height, width, seed=seed, split=split, lidar_beams=beams,
+                           lidar_azimuth_steps=firings)
     t0 = time.perf_counter()
     manifest = write_shards(world, out, samples_per_shard=per_shard, workers=workers, progress=False)
     print(f"{split} shards: {out} ({manifest['total_samples']} samples, seed {seed}; "
@@ -295,6 +303,11 @@ def parser(doc: str = __doc__) -> argparse.ArgumentParser:
     p.add_argument("--val-scenes", type=int, default=4)
     p.add_argument("--val-frames", type=int, default=8)
     p.add_argument("--variants", default="full,depth_only,no_stst,no_sam,no_dm,no_curvature")
+    p.add_argument("--train-lidar", default=None, metavar="BEAMSxFIRINGS",
+                   help="the training worlds' LiDAR, beams x firings per turn (default: scaled to the image, "
+                        "returns on ~1 %% of its pixels; the validation worlds keep it): 64x2048 puts returns on "
+                        "~64 %% of a 64x96 image, so the depth loss is nearly dense supervision (what the depth "
+                        "network can reach in the budget when told the depth almost everywhere)")
     p.add_argument("--repeats", type=int, default=1,
                    help="train every variant this many times, interleaved (full, depth_only, full, ...)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training (the machine's cores)")
@@ -323,6 +336,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeats < 1:
         print(f"benchmark_learning: --repeats {args.repeats} must be >= 1", file=sys.stderr)
         return 2
+    lidar = None
+    if args.train_lidar is not None:
+        try:
+            lidar = tuple(int(x) for x in args.train_lidar.lower().split("x"))
+        except ValueError:
+            lidar = ()
+        if len(lidar) != 2 or min(lidar) < 1:
+            print(f"benchmark_learning: --train-lidar {args.train_lidar!r} must be BEAMSxFIRINGS, two positive "
+                  f"integers (e.g. 64x2048)", file=sys.stderr)
+            return 2
     variants = [variant_overrides(v.strip()) for v in args.variants.split(",") if v.strip()]
     names = [name for name, _ in variants]
     if len(set(names)) < len(names):
@@ -334,10 +357,12 @@ def main(argv: list[str] | None = None) -> int:
     runs = [(name if r == 1 else f"{name}.{r}", name, r, over)
             for r in range(1, args.repeats + 1) for name, over in variants]
     size = f"{args.height}x{args.width}"
-    shards = (Path(args.shards_dir) / f"{size}-train{args.train_seed}x{args.train_scenes}x{args.train_frames}"
-              f"-val{args.val_seed}x{args.val_scenes}x{args.val_frames}")
+    # a training LiDAR of its own gets a folder of its own: a default run must never train on a dense set
+    shards = Path(args.shards_dir) / (f"{size}-train{args.train_seed}x{args.train_scenes}x{args.train_frames}"
+                                      f"-val{args.val_seed}x{args.val_scenes}x{args.val_frames}"
+                                      + ("" if lidar is None else f"-trainlidar{lidar[0]}x{lidar[1]}"))
     build_world(shards / "train", "train", args.train_scenes, args.train_frames, args.height, args.width,
-                args.train_seed, 16, 2)
+                args.train_seed, 16, 2, lidar=lidar)
     build_world(shards / "val", "val", args.val_scenes, args.val_frames, args.height, args.width, args.val_seed, 4, 2)
     from pipeline.sources.synthetic import SyntheticWorld
 
@@ -352,7 +377,8 @@ def main(argv: list[str] | None = None) -> int:
                          "train_pairs": args.train_scenes * args.train_frames,
                          "val_pairs": args.val_scenes * args.val_frames, "threads": args.threads,
                          "recipe": str(RECIPE.relative_to(REPO_ROOT)), "extra": args.set, "started": stamp,
-                         "repeats": args.repeats, "motion_baselines": baselines},
+                         "repeats": args.repeats, "motion_baselines": baselines,
+                         "train_lidar": None if lidar is None else list(lidar)},
               "variants": {}}
     json_path = Path(args.json)
     plot_path = Path(args.plot) if args.plot else json_path.with_suffix(".png")
