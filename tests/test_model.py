@@ -123,7 +123,8 @@ def test_bad_inputs_are_refused():
                                          ("sam_input_size", 1000), ("sam_input_size", 2048), ("sam_input_size", 48),
                                          ("sam_chunk", -1), ("sam_crop_to_content", 1), ("sam_grad_checkpoint", "yes"),
                                          ("pose_correlation_radius", -1), ("pose_correlation_radius", True),
-                                         ("pose_correlation_radius", 1.5)])
+                                         ("pose_correlation_radius", 1.5), ("pose_correlation_levels", 0),
+                                         ("pose_correlation_levels", 6), ("pose_correlation_levels", True)])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"ModelConfig\\..*{field}"):
         ModelConfig(**{field: value})
@@ -615,6 +616,27 @@ def test_cameras_that_disagree_are_combined_not_one_of_them_taken():
     assert (per_cam.std(dim=1) > 1e-4).any()  # the cameras do disagree
     torch.testing.assert_close(seen["rig"], per_cam.mean(dim=1))
 
+
+
+@pytest.mark.parametrize("levels", [2, 5])
+def test_cost_volumes_compare_the_finest_levels_asked_for(levels):
+    """pose_correlation_levels = k: the cost-volume profiles read the STST features of the k finest
+    levels (H/2 first) and no others: a change to the finest level's features changes the profile, a
+    change to any level from k on does not (and with k = 5 the coarsest level's change does).
+    Catches the option ignored (every level compared), the coarsest levels taken instead of the
+    finest, or the profile's width not following k (the per-camera maps built for five levels)."""
+    model = _trained_pose_model(pose_correlation_radius=2, pose_correlation_levels=levels)
+    g = torch.Generator().manual_seed(3)
+    chans = [64, 64, 128, 256, 512]
+    feats = [torch.randn(2 * 2 * 6, c, 32 >> l, 48 >> l, generator=g) for l, c in enumerate(chans)]
+    with torch.no_grad():
+        base = model.pose.flow_profile(feats, 2, 6)
+        assert model.pose.correlation_profiles(feats, 2, 6).shape == (2, 6, levels * 25)
+        for l in range(5):
+            poked = list(feats)
+            poked[l] = torch.randn(poked[l].shape, generator=g)
+            moved = not torch.equal(model.pose.flow_profile(poked, 2, 6), base)
+            assert moved == (l < levels), (l, levels)
 
 def test_local_correlation_peaks_at_the_shift_between_the_frames():
     """The cost volume against a closed form: a source that is the target moved by (dy, dx) cells

@@ -27,7 +27,8 @@ M = B·G·N images:
 
 Cost volumes (``correlation_radius`` r > 0, an option that changes the method): at every level the
 two STST grids of a camera are compared explicitly, the cosine similarity of each target cell with
-the source cells within r cells (``local_correlation``, FlowNetC's cost volume); averaged over the
+the source cells within r cells (``local_correlation``, FlowNetC's cost volume), at every level or
+only the finest ``correlation_levels``; averaged over the
 grid, layer-normalised over the (2r+1)^2 displacements and standardised over the training pairs
 (``RunningStandardize``), each camera's profile goes through a linear map of its own; the mean over
 the cameras joins the LayerNorm'd rig feature before the MLP.  Why: the paper's form scores what
@@ -116,7 +117,7 @@ class PoseNet(nn.Module):
     def __init__(self, level_channels: Sequence[int], depth_feature_channels: Sequence[int] | None,
                  num_frames: int, pose_channels: int = 64, hidden: int = 256, max_rotation: float = 0.1,
                  max_translation: float = 4.0, pose_input: str = "features", correlation_radius: int = 0,
-                 num_cameras: int = 6):
+                 num_cameras: int = 6, correlation_levels: int | None = None):
         super().__init__()
         L = len(level_channels)
         if num_frames != 2:
@@ -131,6 +132,10 @@ class PoseNet(nn.Module):
         if correlation_radius < 0 or (correlation_radius and pose_input != "features"):
             raise ValueError("PoseNet: correlation_radius must be >= 0, and > 0 only with pose_input='features'")
         self.correlation_radius = int(correlation_radius)
+        # the cost volumes compare the finest ``correlation_levels`` levels (None: every level)
+        self.correlation_levels = L if correlation_levels is None else int(correlation_levels)
+        if not 1 <= self.correlation_levels <= L:
+            raise ValueError(f"PoseNet: correlation_levels must be in [1, {L}], got {correlation_levels}")
         P = pose_channels
         if pose_input == "features":
             if self.use_depth:
@@ -150,7 +155,7 @@ class PoseNet(nn.Module):
         self.camera_code = nn.Linear(12, width)
         if self.correlation_radius:
             # camera n's cost-volume profile [L·K²] -> hidden by its own linear map (W_n, b_n)
-            k2 = len(level_channels) * (2 * self.correlation_radius + 1) ** 2
+            k2 = self.correlation_levels * (2 * self.correlation_radius + 1) ** 2
             self.flow_weight = nn.Parameter(torch.randn(num_cameras, k2, hidden) * (2.0 / k2) ** 0.5)
             self.flow_bias = nn.Parameter(torch.zeros(num_cameras, hidden))
             # measured: a profile varies from pair to pair by a small fraction of its level, which
@@ -196,13 +201,13 @@ class PoseNet(nn.Module):
         return torch.cat(parts, dim=1)
 
     def correlation_profiles(self, sts_features: list[torch.Tensor], B: int, N: int) -> torch.Tensor:
-        """Each camera's cost volume (target against source, ``local_correlation``) at every level,
-        averaged over the grid and layer-normalised over its (2r+1)^2 displacements (its shape,
-        where the match is, carries the motion; its level does not): [B, N, L·(2r+1)^2]
-        (level-major), fp32."""
+        """Each camera's cost volume (target against source, ``local_correlation``) at each of the
+        finest ``correlation_levels`` levels (Lc), averaged over the grid and layer-normalised over
+        its (2r+1)^2 displacements (its shape, where the match is, carries the motion; its level
+        does not): [B, N, Lc·(2r+1)^2] (level-major, finest first), fp32."""
         G, r = self.num_frames, self.correlation_radius
         out = []
-        for f in sts_features:
+        for f in sts_features[:self.correlation_levels]:
             h, w = f.shape[-2:]
             frames = f.reshape(B, G, N, -1, h, w)
             corr = local_correlation(frames[:, 0].reshape(B * N, -1, h, w), frames[:, 1].reshape(B * N, -1, h, w), r)

@@ -138,6 +138,11 @@ class ModelConfig:
     cells within r cells of it (FlowNetC's cost volume, (2r+1)^2 values per cell), averaged over
     the grid, goes through a linear map of its camera into that camera's pose feature.  0: the
     paper's form (the frames only concatenated).  Only with pose_input='features'."""
+    pose_correlation_levels: int = 5
+    """With the cost volumes: how many of the five levels they compare, the finest first (5: every
+    level, H/2 ... H/32; 2: H/2 and H/4).  At 64x96 the coarse grids (4x6, 2x3) hold few cells within
+    r of each other, and a linear read of their profiles added error to the fine levels' (measured,
+    docs/benchmarks.md)."""
 
     def __post_init__(self):
         def bad(name, why):
@@ -192,6 +197,9 @@ class ModelConfig:
             bad("pose_correlation_radius", "must be an integer >= 0 (0 = off)")
         if v and self.pose_input != "features":
             bad("pose_correlation_radius", "compares feature grids: only with pose_input='features'")
+        v = self.pose_correlation_levels
+        if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= self.num_layers:
+            bad("pose_correlation_levels", f"must be an integer in [1, {self.num_layers}] (the finest levels compared)")
         if self.init_depth is not None and not (self.min_depth < self.init_depth < self.max_depth):
             bad("init_depth", f"must lie strictly between min_depth and max_depth, got {self.init_depth}")
 
@@ -249,7 +257,7 @@ class SemiSMD(nn.Module):
                             num_frames=cfg.num_frames, pose_channels=cfg.pose_channels,
                             max_rotation=cfg.pose_max_rotation, max_translation=cfg.pose_max_translation,
                             pose_input=cfg.pose_input, correlation_radius=cfg.pose_correlation_radius,
-                            num_cameras=cfg.num_cameras)
+                            num_cameras=cfg.num_cameras, correlation_levels=cfg.pose_correlation_levels)
 
     def sam_features(self, images: torch.Tensor) -> torch.Tensor:
         """images [M,3,H,W] RGB in [0,1] -> frozen semantic features [M,256,g,g] (g = 64 for
