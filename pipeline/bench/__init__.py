@@ -36,7 +36,15 @@ def kill_live_groups() -> None:
 def end_children_on_signal() -> None:
     """In the parent (main thread): SIGTERM and SIGINT kill the children's process groups in
     ``LIVE_GROUPS`` and exit with 128 + the signal (SystemExit, so ``finally`` blocks and
-    multiprocessing's exit handler, which terminates daemonic children, still run)."""
+    multiprocessing's exit handler, which terminates daemonic children, still run).
+
+    It also makes multiprocessing's temporary folder (``pymp-*``, where a process puts the sockets it
+    passes file descriptors through: a DataLoader worker sending a tensor) the parent's, created now:
+    the children inherit it instead of each creating one of their own, which stayed behind in TMPDIR
+    when the signal ended the child (seen in CI); the parent's exit handler removes it."""
+    import multiprocessing.util
+
+    multiprocessing.util.get_temp_dir()
 
     def handler(signum, frame):
         kill_live_groups()
