@@ -646,7 +646,12 @@ def test_channels_last_runs_and_changes_only_the_memory_format(tmp_path, shards,
         built[-1].encoder(torch.rand(1, 3, H, W).contiguous())
     h.remove()
     assert outputs and outputs[0].is_contiguous(memory_format=torch.channels_last)
-    assert fast.losses == pytest.approx(plain.losses, rel=1e-4)
+    # the first step's loss differs only by the convolutions' summation order; after one Adam step
+    # (which divides each gradient by its own magnitude, so near-zero gradients of either sign move a
+    # weight by the full step) the second by more: 1.15e-4 relative measured in CI. A model or data
+    # that differs (a bug) moves them by percents.
+    assert fast.losses[0] == pytest.approx(plain.losses[0], rel=1e-4)
+    assert fast.losses[1:] == pytest.approx(plain.losses[1:], rel=1e-3)
 
 
 @pytest.mark.slow
