@@ -25,10 +25,10 @@ M = B·G·N images:
    the ego motion T_src_tgt in the ego frame: axis-angle ``w`` (radians) and translation ``t``
    (metres), each bounded, ``w = max_rotation · tanh(o_w)``, ``t = max_translation · tanh(o_t)``.
 
-Cost volumes (``correlation_radius`` r > 0, an option that changes the method): at every level the
-two STST grids of a camera are compared explicitly, the cosine similarity of each target cell with
-the source cells within r cells (``local_correlation``, FlowNetC's cost volume), at every level or
-only the finest ``correlation_levels``; averaged over the
+Cost volumes (``correlation_radius`` r > 0, an option that changes the method): at each of the
+finest ``correlation_levels`` levels (every level by default) the two STST grids of a camera are
+compared explicitly, the cosine similarity of each target cell with the source cells within r cells
+(``local_correlation``, FlowNetC's cost volume); averaged over the
 grid, layer-normalised over the (2r+1)^2 displacements and standardised over the training pairs
 (``RunningStandardize``), each camera's profile goes through a linear map of its own; the mean over
 the cameras joins the LayerNorm'd rig feature before the MLP.  Why: the paper's form scores what
@@ -154,7 +154,7 @@ class PoseNet(nn.Module):
             width = L * P
         self.camera_code = nn.Linear(12, width)
         if self.correlation_radius:
-            # camera n's cost-volume profile [L·K²] -> hidden by its own linear map (W_n, b_n)
+            # camera n's cost-volume profile [Lc·K²] (Lc = correlation_levels) -> hidden by its own linear map (W_n, b_n)
             k2 = self.correlation_levels * (2 * self.correlation_radius + 1) ** 2
             self.flow_weight = nn.Parameter(torch.randn(num_cameras, k2, hidden) * (2.0 / k2) ** 0.5)
             self.flow_bias = nn.Parameter(torch.zeros(num_cameras, hidden))
