@@ -322,6 +322,30 @@ def test_gradient_accumulation_counts(tmp_path, shards):
     assert res.mlflow_run_id is None
 
 
+def test_train_max_minutes_ends_the_run_at_the_step_that_spends_it(tmp_path, shards, capsys):
+    """A budget of 60 microseconds is spent by the first step whatever the machine's load: training
+    stops there (not at the 12 steps of its 4 epochs) and the run ends as at its last step, saved.
+    Bug caught: the budget not applied, or applied only at an epoch's end."""
+    res = tr.run(_cfg(tmp_path, shards / "three", run="budget", train={"epochs": 4, "max_minutes": 1e-6, "log_every": 1},
+                      tracking={"enabled": False}))
+    assert res.steps_per_epoch == 3 and res.step == 1
+    assert [p.name for p in res.checkpoints] == ["step-00000001"]
+    assert "train.max_minutes=1e-06 spent at step 1" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("steps_left,done,wall,train,budget_left,expect", [
+    (100, 10, 20.0, 20.0, None, 200.0),  # no budget: the step schedule at 2 s a step
+    (1000, 10, 20.0, 10.0, 30.0, 60.0),  # 30 s of training clock left, each costing 2 s of wall time
+    (5, 10, 20.0, 20.0, 1000.0, 10.0),  # the schedule ends first
+    (1000, 10, 20.0, 20.0, -3.0, 0.0),  # the budget overspent by the last step: ends now
+])
+def test_the_eta_is_the_sooner_of_the_schedule_and_the_budget(steps_left, done, wall, train, budget_left, expect):
+    """Closed forms.  Bug caught: a train.max_minutes run printing the epoch schedule's ETA (2 h 13 min
+    in a 30-minute benchmark run), or the budget's training seconds taken for wall seconds."""
+    assert tr.eta_seconds(steps_left, done, wall, train, budget_left) == pytest.approx(expect)
+    assert math.isnan(tr.eta_seconds(5, 0, 0.0, 0.0, None))  # before the first step
+
+
 def test_missing_shards_error_names_split(tmp_path):
     with pytest.raises(tr.MissingShardsError, match="train shards"):
         tr.run(_cfg(tmp_path, tmp_path / "nothing"))

@@ -368,6 +368,21 @@ def _build_loader_checked(cfg: TrainConfig, split: str, path: Path, train: bool,
 # ----------------------------------------------------------------------------- small pieces
 
 
+def eta_seconds(steps_left: int, steps_done: int, wall_s: float, train_s: float,
+                budget_left_s: float | None) -> float:
+    """Wall seconds until the run stops, at this run's pace so far: the sooner of the step schedule's end
+    (``steps_left`` at ``wall_s / steps_done`` each) and, when ``train.max_minutes`` is set, its budget
+    (``budget_left_s`` seconds of the training clock, which counts only train steps, turned into wall
+    seconds by this run's ratio ``wall_s / train_s``: evaluations and checkpoints take wall time the
+    budget does not count).  ``budget_left_s`` None: no budget.  NaN before the first step."""
+    if steps_done <= 0:
+        return math.nan
+    eta = steps_left * wall_s / steps_done
+    if budget_left_s is not None and train_s > 0:
+        eta = min(eta, max(budget_left_s, 0.0) * wall_s / train_s)
+    return eta
+
+
 def _fmt_eta(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"
@@ -564,6 +579,7 @@ class Training:
         self.pose_since_eval = torch.zeros(3, dtype=torch.float64, device=self.device)
         self.last_saved = state.step if plan.resume_from is not None else None
         self.run_t0, self.run_step0 = time.perf_counter(), state.step
+        self.run_train_s0 = state.train_seconds  # the training clock at this run's start (a resume's is not 0)
         self.range_checked = False
         self.last_lr = schedule(state.step)
         every = cfg.eval.every_minutes * 60.0
@@ -773,9 +789,10 @@ class Training:
         elapsed = time.perf_counter() - w.t0
         steps = max(1, w.steps)
         sps = steps * self.per_step_samples / max(elapsed, 1e-9)
-        done = step - self.run_step0
-        eta = (self.stop_step - step) * (time.perf_counter() - self.run_t0) / max(done, 1)
         st = self.state
+        budget = self.cfg.train.max_minutes * 60.0
+        eta = eta_seconds(self.stop_step - step, step - self.run_step0, time.perf_counter() - self.run_t0,
+                          st.train_seconds - self.run_train_s0, budget - st.train_seconds if budget > 0 else None)
         metrics = {"train/lr": lr, "train/samples_per_s": sps, "train/data_time_s": data_t / steps,
                    "train/compute_time_s": compute_t / steps, "train/epoch": st.epoch,
                    "train/samples_seen": st.samples_seen, "train/nonfinite_skipped": st.nonfinite_total,
