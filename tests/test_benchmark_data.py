@@ -63,3 +63,33 @@ def test_the_benchmark_stopped_mid_measurement_leaves_no_process(tmp_path, part,
             if not gone(p):
                 p.kill()
         proc.wait()
+
+
+AFTER_FORK_SIGTERM = """
+import os, signal, sys, time
+from pipeline.bench import end_children_on_signal
+end_children_on_signal()
+def after_in_parent():
+    os.kill(os.getpid(), signal.SIGTERM)  # the handler runs here, inside the callback
+    time.sleep(0.2)
+os.register_at_fork(after_in_parent=after_in_parent)
+pid = os.fork()
+if pid == 0:
+    os._exit(0)
+os.waitpid(pid, 0)
+time.sleep(30)  # measuring on
+sys.exit(0)
+"""
+
+
+def test_a_sigterm_handled_inside_an_after_fork_callback_still_ends_the_job():
+    """Python drops an exception raised in an os.fork callback, a __del__ or a weakref callback ("Exception
+    ignored in ..."); logging's _releaseLock runs after every fork, so a SIGTERM that arrived while a
+    DataLoader worker or a forked decode process started was lost and the data benchmark measured on
+    (seen: 1 of 4 SIGTERMs in its loader part, stderr naming _releaseLock).  Here the signal lands in
+    such a callback on purpose: the job must still exit 143.  Bug caught: the handler's exit lost
+    (planted: the hook that delivers it again removed -> exit 0 after 30 s)."""
+    proc = subprocess.run([sys.executable, "-c", AFTER_FORK_SIGTERM], cwd=REPO, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 143, (proc.returncode, proc.stderr[-2000:])
+

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
+import threading
 
 
 #: process groups (one per measuring child, started with start_new_session=True) to kill on exit
@@ -36,7 +38,9 @@ def kill_live_groups() -> None:
 def end_children_on_signal() -> None:
     """In the parent (main thread): SIGTERM and SIGINT kill the children's process groups in
     ``LIVE_GROUPS`` and exit with 128 + the signal (SystemExit, so ``finally`` blocks and
-    multiprocessing's exit handler, which terminates daemonic children, still run).
+    multiprocessing's exit handler, which terminates daemonic children, still run).  Where Python drops
+    that exit (the handler ran inside an after-fork callback or a finaliser, ``sys.unraisablehook``),
+    the signal is raised again.
 
     It also makes multiprocessing's temporary folder (``pymp-*``, where a process puts the sockets it
     passes file descriptors through: a DataLoader worker sending a tensor) the parent's, created now:
@@ -48,7 +52,33 @@ def end_children_on_signal() -> None:
 
     def handler(signum, frame):
         kill_live_groups()
-        raise SystemExit(128 + signum)
+        raise SignalExit(signum)
 
+    previous_hook = sys.unraisablehook
+
+    def unraisable(info):
+        # Python runs a signal handler wherever the main thread is, also inside code whose exceptions it
+        # prints and drops ("Exception ignored in ..."): a callback after os.fork (logging's _releaseLock,
+        # at every DataLoader worker's or forked process's start), a __del__, a weakref callback.  The
+        # exit raised there is lost and the job would go on.  Deliver the signal again shortly, from
+        # another thread, so that it lands where the main thread runs next (raised here, the handler
+        # would run inside this hook, whose exceptions are dropped too); lost again, it comes back here.
+        # Seen: 1 SIGTERM of 4 lost in the data benchmark's loader part (logging's _releaseLock).
+        if isinstance(info.exc_value, SignalExit):
+            again = threading.Timer(0.1, os.kill, (os.getpid(), info.exc_value.signum))
+            again.daemon = True
+            again.start()
+            return
+        previous_hook(info)
+
+    sys.unraisablehook = unraisable
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, handler)
+
+
+class SignalExit(SystemExit):
+    """The exit ``end_children_on_signal``'s handler raises: code 128 + the signal."""
+
+    def __init__(self, signum: int):
+        super().__init__(128 + signum)
+        self.signum = signum
