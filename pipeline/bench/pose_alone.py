@@ -33,7 +33,7 @@ from pipeline.loader import collate
 from pipeline.sources.synthetic import SyntheticWorld
 from semismd.geometry import matrix_to_axis_angle, odometry_motion, pose_vec_to_mat
 from semismd.losses import SemiSMDLoss, LossConfig
-from semismd.metrics import DepthMetricAccumulator, pose_errors
+from semismd.metrics import DepthMetricAccumulator
 from semismd.model import ModelConfig, SemiSMD
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -78,29 +78,30 @@ def exact_depth(batch: dict, max_depth: float) -> torch.Tensor:
     return torch.where(d > 0, d, torch.full_like(d, max_depth))
 
 
-def _errors(model: SemiSMD, batches: list[dict]) -> tuple[float, float, float]:
-    """(translation error cm, rotation error °, spread of the predicted translations cm: the RMS
-    distance from their mean, 0 for a net that predicts one motion for every pair), through the
-    evaluation's own accumulator (``DepthMetricAccumulator.update_pose``)."""
-    model.eval()
+def _accumulate(pairs) -> tuple[float, float, float]:
+    """(translation error cm, rotation error °, spread of the predicted translations cm: the RMS distance
+    from their mean) of ``(T_pred, T_true)`` pairs of [B,4,4], through the evaluation's own accumulator
+    (``DepthMetricAccumulator.update_pose``)."""
     acc = DepthMetricAccumulator(schema.CAMERA_RINGS["synthetic"])
-    with torch.no_grad():
-        for b in batches:
-            out = model(b["images"], b["K"], b["E"])
-            acc.update_pose(out["T_src_tgt"].double(), true_motion(b))
-    model.train()
+    for T_pred, T_true in pairs:
+        acc.update_pose(T_pred, T_true)
     res = acc.compute_pose()
     return 100.0 * res["trans_err_m"], res["rot_err_deg"], 100.0 * res["pred_spread_m"]
 
 
+def _errors(model: SemiSMD, batches: list[dict]) -> tuple[float, float, float]:
+    """The model's errors on ``batches`` in eval mode (``_accumulate``; the spread is 0 for a net that
+    predicts one motion for every pair)."""
+    model.eval()
+    with torch.no_grad():
+        res = _accumulate((model(b["images"], b["K"], b["E"])["T_src_tgt"].double(), true_motion(b)) for b in batches)
+    model.train()
+    return res
+
+
 def _baseline(batches: list[dict], T_const: torch.Tensor) -> tuple[float, float]:
-    t, r = [], []
-    for b in batches:
-        T = true_motion(b)
-        e = pose_errors(T_const.expand_as(T), T)
-        t.append(e["trans_err_m"])
-        r.append(e["rot_err_deg"])
-    return 100.0 * float(torch.cat(t).mean()), float(torch.cat(r).mean())
+    """(translation error cm, rotation error °) of always predicting ``T_const`` [1,4,4]."""
+    return _accumulate((T_const.expand_as(T), T) for T in map(true_motion, batches))[:2]
 
 
 def run(cfg: PoseAloneConfig, log=print) -> dict:
