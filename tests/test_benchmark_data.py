@@ -92,4 +92,3 @@ def test_a_sigterm_handled_inside_an_after_fork_callback_still_ends_the_job():
     proc = subprocess.run([sys.executable, "-c", AFTER_FORK_SIGTERM], cwd=REPO, capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 143, (proc.returncode, proc.stderr[-2000:])
-
