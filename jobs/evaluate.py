@@ -39,10 +39,16 @@ class UsageError(ValueError):
     pass
 
 
+_WEIGHTS = {"ema": "the weight average", "raw": "raw weights"}
+
+
 def parse_args(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0], allow_abbrev=False)
     p.add_argument("--run", help="run folder runs/<job>/<name> (its newest complete checkpoint)")
     p.add_argument("--checkpoint", help="a checkpoint folder (step-XXXXXXXX) or a model export")
+    p.add_argument("--weights", choices=("auto", "ema", "raw"), default="auto",
+                   help="a checkpoint's weight average (train.ema_decay) or its raw weights (default auto: the "
+                        "average when the checkpoint has one, as the run's own evaluations)")
     p.add_argument("--shards", required=True, help="a shard set, or a root holding <split>/")
     p.add_argument("--split", default=None, help="split to evaluate (default: the run's data.val_split)")
     p.add_argument("--max-depth", type=float, nargs="+", default=None, metavar="M",
@@ -129,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         for flag in ("max_batches",):
             if getattr(args, flag) < 0:
                 raise UsageError(f"--{flag.replace('_', '-')} must be >= 0")
-        loaded = load_model(args.run, args.checkpoint)
+        loaded = load_model(args.run, args.checkpoint, args.weights)
         cfg = loaded.cfg
         split = args.split or cfg.data.val_split
         shard_dir = split_dir(args.shards, split)
@@ -173,7 +179,7 @@ def _run(args, loaded, cfg, split, shard_dir, spec, out, uri, train_id) -> int:
     if main:
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".tmp-{out.name}-"))
-        print(f"evaluating {loaded.kind} {loaded.source} (step {loaded.step}) on {shard_dir} ({loader.num_samples} "
+        print(f"evaluating {loaded.kind} {loaded.source} (step {loaded.step}, {_WEIGHTS[loaded.weights]}) on {shard_dir} ({loader.num_samples} "
               f"samples on rank 0, {acc.num_processes} process(es), {acc.device}, precision {acc.mixed_precision})",
               flush=True)
     try:
@@ -186,7 +192,7 @@ def _run(args, loaded, cfg, split, shard_dir, spec, out, uri, train_id) -> int:
     if not main:
         return 0 if (res.complete or args.allow_partial) else 2
     provenance = {"model": {"kind": loaded.kind, "path": str(loaded.source.resolve()), "step": loaded.step,
-                            "run_dir": str(loaded.run_dir.resolve()) if loaded.run_dir else None,
+                            "weights": loaded.weights, "run_dir": str(loaded.run_dir.resolve()) if loaded.run_dir else None,
                             "training_run_id": train_id},
                   "shards": str(shard_dir.resolve()), "split": split, "world_size": acc.num_processes,
                   "precision": acc.mixed_precision}
@@ -239,7 +245,7 @@ def _log_mlflow(uri, train_id, loaded, cfg, split, shard_dir, spec, res, out: Pa
         exp_id = exp.experiment_id if exp else client.create_experiment(name)
         train_name = loaded.run_dir.name if loaded.run_dir else loaded.source.name
     tags = {TAG_KIND: "evaluation", "semismd.checkpoint": str(loaded.source.resolve()),
-            "semismd.checkpoint_step": str(loaded.step), "semismd.split": split,
+            "semismd.checkpoint_step": str(loaded.step), "semismd.weights": loaded.weights, "semismd.split": split,
             "semismd.shards": str(shard_dir.resolve()), "semismd.report": str(out.resolve()),
             "dataset": cfg.data.dataset}
     if train_id:

@@ -24,17 +24,20 @@ def main(argv: list[str] | None = None) -> int:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--run", help="run folder runs/<job>/<name> (its newest complete checkpoint)")
     src.add_argument("--checkpoint", help="a checkpoint folder step-XXXXXXXX")
+    p.add_argument("--weights", choices=("auto", "ema", "raw"), default="auto",
+                   help="a checkpoint's weight average (train.ema_decay) or its raw weights (default auto: the "
+                        "average when the checkpoint has one, as the run's own evaluations)")
     p.add_argument("--out", required=True, help="the new export folder")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     from pipeline.export import ModelSourceError, export_model, read_export_meta
 
     try:
-        out = export_model(args.out, run=args.run, checkpoint=args.checkpoint)
+        out = export_model(args.out, run=args.run, checkpoint=args.checkpoint, weights=args.weights)
     except ModelSourceError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     meta = read_export_meta(out)
-    print(f"exported step {meta['step']} of {meta['source_checkpoint']} to {out} "
+    print(f"exported step {meta['step']} of {meta['source_checkpoint']} ({meta['weights']} weights) to {out} "
           f"({meta['parameters']:,} values, sha256 {meta['sha256'][:16]}...)")
     return 0
 

@@ -68,6 +68,9 @@ def parse_args(argv):
     p.add_argument("--num-workers", type=int, default=1, help="loader workers for --shards")
     p.add_argument("--cpu", action="store_true", help="run on the CPU even when a GPU is present")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--weights", choices=("auto", "ema", "raw"), default="auto",
+                   help="a checkpoint's weight average (train.ema_decay) or its raw weights (default auto: the "
+                        "average when the checkpoint has one)")
     return p.parse_args(argv)
 
 
@@ -121,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out)
         if out.exists() and (not out.is_dir() or any(out.iterdir())):
             raise UsageError(f"--out {str(out)!r} already exists and is not empty: choose a new folder")
-        loaded = load_model(args.run, args.checkpoint)
+        loaded = load_model(args.run, args.checkpoint, args.weights)
         cfg = loaded.cfg
         cameras = list(CAMERA_RINGS[cfg.data.dataset])
         if args.split is not None and not args.shards:

@@ -11,7 +11,10 @@ state besides the weights.  An **export** is what a user ships or evaluates::
                              model.safetensors), "parameters", "created"}
 
 ``load_model`` reads an export, a complete checkpoint folder, or a run folder (its newest
-complete checkpoint), so ``jobs/evaluate.py`` and ``jobs/infer.py`` take any of them; the
+complete checkpoint), so ``jobs/evaluate.py`` and ``jobs/infer.py`` take any of them.  A checkpoint
+of a run with a weight average (``train.ema_decay``, ``ema.safetensors``) gives the average by
+default (``weights="auto"``: what the run's own evaluations evaluated), the raw weights with
+``weights="raw"``; an export holds one of the two and records which (``"weights"``).  The
 weights are loaded strictly (every key, every shape) into a network built from the recorded
 config.  Frozen MobileSAM and ImageNet ResNet weights come from the checkpoint too, so the
 original weight files need not exist where the model is loaded.
@@ -60,6 +63,7 @@ class LoadedModel:
     run_dir: Path | None
     mlflow_run_id: str | None
     tracking_uri: str | None
+    weights: str = "raw"  # "ema": the run's weight average (train.ema_decay); "raw": the optimizer's weights
 
 
 def sha256_file(path: Path) -> str:
@@ -192,12 +196,47 @@ def _load_cfg(path: Path):
         raise ModelSourceError(f"{str(path)!r}: {e}") from None
 
 
-def load_model(run: str | os.PathLike | None = None, checkpoint: str | os.PathLike | None = None) -> LoadedModel:
+WEIGHT_CHOICES = ("auto", "ema", "raw")
+
+
+def with_average(state: dict[str, torch.Tensor], ckpt: Path) -> dict[str, torch.Tensor]:
+    """``state`` (a checkpoint's raw weights) with the tensors of its weight average (``ema.safetensors``)
+    in their place, each in the raw tensor's dtype."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from pipeline.train.ema import EMA_FILE
+
+    f = ckpt / EMA_FILE
+    try:
+        avg = load_file(str(f))
+    except (SafetensorError, OSError) as e:
+        raise ModelSourceError(f"{str(f)!r}: not a readable safetensors file ({e})") from None
+    unknown = sorted(set(avg) - set(state))
+    if unknown:
+        raise ModelSourceError(f"{str(f)!r}: the weight average names tensors the checkpoint's weights do not "
+                               f"have: {unknown[:4]}")
+    return {k: (avg[k].to(v.dtype) if k in avg else v) for k, v in state.items()}
+
+
+def load_model(run: str | os.PathLike | None = None, checkpoint: str | os.PathLike | None = None,
+               weights: str = "auto") -> LoadedModel:
     """The network of an export, a checkpoint folder, or a run folder's newest complete checkpoint
-    (see ``resolve_source``), without any optimizer state."""
+    (see ``resolve_source``), without any optimizer state.  ``weights``: "auto" (a checkpoint's weight
+    average when it has one, else its weights), "ema" (the average; an error where there is none) or
+    "raw" (the optimizer's weights)."""
+    from pipeline.train.ema import EMA_FILE
+
+    if weights not in WEIGHT_CHOICES:
+        raise ModelSourceError(f"weights {weights!r}: must be one of {', '.join(WEIGHT_CHOICES)}")
     kind, path = resolve_source(run, checkpoint)
     if kind == "export":
         meta = read_export_meta(path)
+        held = meta.get("weights", "raw")
+        if weights != "auto" and weights != held:
+            raise ModelSourceError(f"export {str(path)!r} holds the {'weight average' if held == 'ema' else 'raw weights'}"
+                                   f" only (export.json weights={held!r}); export the checkpoint again with "
+                                   f"--weights {weights}")
         cfg = _load_cfg(path / EXPORT_CONFIG)
         weights = path / WEIGHTS
         if not weights.is_file():
@@ -211,14 +250,22 @@ def load_model(run: str | os.PathLike | None = None, checkpoint: str | os.PathLi
         model = build_model(cfg, load_file(str(weights)), f"export {str(path)!r}")
         run_dir = Path(meta["run_dir"]) if meta.get("run_dir") else None
         return LoadedModel(model, cfg, int(meta["step"]), kind, path, run_dir, meta.get("mlflow_run_id"),
-                           meta.get("tracking_uri"))
+                           meta.get("tracking_uri"), held)
     state = json.loads((path / TRAIN_STATE).read_text())
     if not (path / CONFIG).is_file():
         raise ModelSourceError(f"checkpoint {str(path)!r}: {CONFIG} is missing")
     cfg = _load_cfg(path / CONFIG)
-    model = build_model(cfg, read_checkpoint_weights(path), f"checkpoint {str(path)!r}")
+    has_average = (path / EMA_FILE).is_file()
+    if weights == "ema" and not has_average:
+        raise ModelSourceError(f"checkpoint {str(path)!r} holds no weight average ({EMA_FILE}: its run had "
+                               f"train.ema_decay 0); use --weights raw or auto")
+    use = "ema" if has_average and weights != "raw" else "raw"
+    tensors = read_checkpoint_weights(path)
+    if use == "ema":
+        tensors = with_average(tensors, path)
+    model = build_model(cfg, tensors, f"checkpoint {str(path)!r}")
     return LoadedModel(model, cfg, int(state.get("step", 0)), kind, path, path.parent.parent,
-                       state.get("mlflow_run_id"), state.get("tracking_uri"))
+                       state.get("mlflow_run_id"), state.get("tracking_uri"), use)
 
 
 def read_export_meta(path: Path) -> dict:
@@ -241,8 +288,9 @@ def read_export_meta(path: Path) -> dict:
 
 
 def export_model(out: str | os.PathLike, run: str | os.PathLike | None = None,
-                 checkpoint: str | os.PathLike | None = None) -> Path:
-    """Write the model-only export of a checkpoint (or a run's newest) to the new folder ``out``.
+                 checkpoint: str | os.PathLike | None = None, weights: str = "auto") -> Path:
+    """Write the model-only export of a checkpoint (or a run's newest) to the new folder ``out``:
+    its weight average or raw weights as ``weights`` chooses (``load_model``).
 
     The folder appears whole or not at all (written beside it under a temporary name, then
     renamed); an existing non-empty ``out`` is refused."""
@@ -253,7 +301,7 @@ def export_model(out: str | os.PathLike, run: str | os.PathLike | None = None,
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ModelSourceError(f"export folder {str(out)!r} already exists and is not empty: choose another --out")
-    loaded = load_model(run, checkpoint)  # checks the weights against the config before anything is written
+    loaded = load_model(run, checkpoint, weights)  # checks the weights against the config before anything is written
     if loaded.kind == "export":
         raise ModelSourceError(f"{str(loaded.source)!r} is already an export")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -265,7 +313,7 @@ def export_model(out: str | os.PathLike, run: str | os.PathLike | None = None,
         meta = {"format": EXPORT_FORMAT, "version": EXPORT_VERSION, "step": loaded.step,
                 "source_checkpoint": str(loaded.source.resolve()),
                 "run_dir": str(loaded.run_dir.resolve()) if loaded.run_dir else None,
-                "mlflow_run_id": loaded.mlflow_run_id, "tracking_uri": loaded.tracking_uri,
+                "mlflow_run_id": loaded.mlflow_run_id, "tracking_uri": loaded.tracking_uri, "weights": loaded.weights,
                 "dataset": loaded.cfg.data.dataset, "sha256": sha256_file(tmp / WEIGHTS),
                 "parameters": int(sum(v.numel() for v in state.values())),
                 "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}

@@ -126,20 +126,12 @@ def _cm(metres: float | None) -> float | None:
     return None if metres is None else 100.0 * metres
 
 
-def read_points(run_dir: Path) -> list[dict]:
-    """The evaluation points the trainer wrote to <run>/eval/step-*.json, in step order."""
-    points = []
-    for path in sorted((run_dir / "eval").glob("step-*.json")):
-        d = json.loads(path.read_text())
-        m = d["metrics"]
-        dense = "val_dense/all/abs_rel" in m
-        pre = "val_dense" if dense else "val"
-        cams = sorted({k.split("/")[1] for k in m if k.startswith(pre + "/") and k.endswith("/abs_rel")} - {"all"})
-        tp = d.get("train_pose") or {}
-        points.append({
-            "minutes": float(d.get("train_minutes", float("nan"))),
-            "step": int(d["step"]),
-            "abs_rel": m["val/all/abs_rel"],
+def _metrics_point(m: dict) -> dict:
+    """One evaluation's figures (its ``metrics``) as a benchmark point's fields."""
+    dense = "val_dense/all/abs_rel" in m
+    pre = "val_dense" if dense else "val"
+    cams = sorted({k.split("/")[1] for k in m if k.startswith(pre + "/") and k.endswith("/abs_rel")} - {"all"})
+    return {"abs_rel": m["val/all/abs_rel"],
             "a1": m["val/all/a1"],
             "dense_abs_rel": m.get("val_dense/all/abs_rel"),
             "dense_a1": m.get("val_dense/all/a1"),
@@ -147,10 +139,24 @@ def read_points(run_dir: Path) -> list[dict]:
             "rot_deg": m["val/pose/rot_err_deg"],
             "spread_cm": _cm(m.get("val/pose/pred_spread_m")),
             "true_spread_cm": _cm(m.get("val/pose/true_spread_m")),
-            "train_trans_cm": 100.0 * tp["trans_err_m"] if tp else None,
-            "train_rot_deg": tp.get("rot_err_deg"),
-            "cameras": {c: m[f"{pre}/{c}/abs_rel"] for c in cams},
-        })
+            "cameras": {c: m[f"{pre}/{c}/abs_rel"] for c in cams}}
+
+
+def read_points(run_dir: Path) -> list[dict]:
+    """The evaluation points the trainer wrote to <run>/eval/step-*.json, in step order.  A run with a
+    weight average (train.ema_decay) is scored by the average; with eval.raw_weights_too its point
+    also holds the raw weights' figures at the same step (``raw``)."""
+    points = []
+    for path in sorted((run_dir / "eval").glob("step-*.json")):
+        d = json.loads(path.read_text())
+        tp = d.get("train_pose") or {}
+        point = {"minutes": float(d.get("train_minutes", float("nan"))), "step": int(d["step"]),
+                 "weights": d.get("weights", "raw"), **_metrics_point(d["metrics"]),
+                 "train_trans_cm": 100.0 * tp["trans_err_m"] if tp else None,
+                 "train_rot_deg": tp.get("rot_err_deg")}
+        if d.get("raw_weights"):
+            point["raw"] = _metrics_point(d["raw_weights"])
+        points.append(point)
     return points
 
 
@@ -275,6 +281,42 @@ def at_equal_steps(result: dict) -> tuple[int, dict[str, dict]]:
     S = min(ends)
     return S, {name: max((p for p in v["points"] if p["step"] <= S), key=lambda p: p["step"])
                for name, v in result["variants"].items() if v["points"]}
+
+
+def weight_average_rows(result: dict) -> dict[str, dict]:
+    """For each variant that evaluated its weight average and its raw weights at the same steps
+    (eval.raw_weights_too): over its evaluations after step 0, the dense AbsRel's mean, its median of the
+    last three, and its swing (the mean |change| from one evaluation to the next), for the average and
+    for the raw weights -> {name: {"evals", "avg": {...}, "raw": {...}}}."""
+    import numpy as np
+
+    out = {}
+    for name, v in result["variants"].items():
+        pts = [p for p in v["points"] if p["step"] > 0 and p.get("raw") and p.get("dense_abs_rel") is not None]
+        if not pts:
+            continue
+        row = {"evals": len(pts)}
+        for which, series in (("avg", [p["dense_abs_rel"] for p in pts]), ("raw", [p["raw"]["dense_abs_rel"] for p in pts])):
+            row[which] = {"end": series[-1], "mean": float(np.mean(series)), "last3": float(np.median(series[-3:])),
+                          "swing": float(np.mean(np.abs(np.diff(series)))) if len(series) > 1 else None}
+        out[name] = row
+    return out
+
+
+def table_weight_average(result: dict) -> str:
+    rows = weight_average_rows(result)
+    if not rows:
+        return ""
+    head = (f"{'variant':<16} {'evals':>5} {'weights':>8} {'dense end':>9} {'mean':>7} {'last-3':>7} "
+            f"{'swing':>7}")
+    lines = ["the weight average against the raw weights, evaluated at the same steps (dense AbsRel; swing: "
+             "mean |change| between evaluations):", head, "-" * len(head)]
+    for name, r in rows.items():
+        for which, label in (("avg", "average"), ("raw", "raw")):
+            x = r[which]
+            lines.append(f"{name if which == 'avg' else '':<16} {r['evals'] if which == 'avg' else '':>5} "
+                         f"{label:>8} {x['end']:>9.3f} {x['mean']:>7.3f} {x['last3']:>7.3f} {_f(x['swing'], '7.3f')}")
+    return "\n".join(lines)
 
 
 def table_equal_steps(result: dict) -> str:
@@ -414,6 +456,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"after it not run; wrote {json_path}", file=sys.stderr)
             return 128 + int(res.signal)
     print("\n" + table(result) + "\n\n" + table_equal_steps(result))
+    if weight_average_rows(result):
+        print("\n" + table_weight_average(result))
     if args.repeats > 1:
         print("\n" + table_summary(result))
     print(f"\nwrote {json_path} and {plot_path}")

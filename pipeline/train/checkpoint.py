@@ -4,6 +4,7 @@ Layout of ``<run>/checkpoints/``::
 
     step-00000100/            a published checkpoint
         model.safetensors, optimizer.bin, random_states_<rank>.pkl, ...   (accelerate / DeepSpeed)
+        ema.safetensors       the weight average, when train.ema_decay > 0 (pipeline/train/ema.py)
         train_state.json      step, epoch, samples seen, RNG per rank, MLflow run id, world size
         config.yaml           the TrainConfig of the run that wrote it
         COMPLETE              written last: JSON {"step", "files": {relative path: {"size", "sha256"}}}
@@ -338,8 +339,13 @@ class CheckpointManager:
         self.accelerator = accelerator
         self.keep_last = keep_last
 
-    def save(self, step: int, train_state: dict[str, Any], config_yaml: str, before_publish=None) -> Path:
+    def save(self, step: int, train_state: dict[str, Any], config_yaml: str, before_publish=None,
+             write_extra=None) -> Path:
         """Write checkpoint ``step-<step>``; returns its path.  Collective.
+
+        ``write_extra(folder)`` runs on rank 0 after the training state is written, before the file
+        records: what it writes into ``folder`` is part of the checkpoint (checked by ``verify``; the
+        trainer writes the weight average, ``ema.safetensors``).
 
         ``before_publish()`` runs on rank 0 once every file is written, before the checkpoint is
         renamed into place (the trainer spools the MLflow metrics it makes durable there).
@@ -405,6 +411,8 @@ class CheckpointManager:
                 state["world_size"] = acc.num_processes
                 write_atomic(tmp / TRAIN_STATE, json.dumps(state, indent=1))
                 write_atomic(tmp / CONFIG, config_yaml)
+                if write_extra is not None:
+                    write_extra(tmp)
                 if before_publish is not None:
                     before_publish()
                 marker = json.dumps({"step": step, "files": file_records(tmp)}, indent=1)

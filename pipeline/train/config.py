@@ -127,6 +127,9 @@ class LoopConfig:
     channels_last: bool = False  # convolution weights (hence activations) in channels-last memory format
     compile: bool = False  # torch.compile of the model for training (evaluation runs it uncompiled)
     compile_backend: str = "inductor"  # torch.compile backend; eager / aot_eager only trace (debugging, tests)
+    # A moving average of the weights (pipeline/train/ema.py), 0 = off: when on, every evaluation (in the
+    # loop, jobs/evaluate.py, jobs/infer.py) and export uses the average, which the checkpoint carries
+    ema_decay: float = 0.0
 
 
 @dataclass
@@ -151,6 +154,9 @@ class EvalConfig:
     # or max_batches) is logged under val_partial/ and tags the run; with allow_partial false
     # the final evaluation then fails the run (after its last checkpoint is saved).
     allow_partial: bool = False
+    # With train.ema_decay > 0: also evaluate the raw (un-averaged) weights in the loop, logged under
+    # raw_weights/ (the average's under val/ as always); a second pass, not counted by train.max_minutes
+    raw_weights_too: bool = False
 
 
 @dataclass
@@ -238,6 +244,10 @@ def _validate_trainer_sections(cfg: TrainConfig) -> None:
     _check(cfg.eval.every_steps >= 0, "eval.every_steps", "must be >= 0")
     _check(cfg.eval.every_minutes >= 0, "eval.every_minutes", "must be >= 0 (0 = off)")
     _check(cfg.train.max_minutes >= 0, "train.max_minutes", "must be >= 0 (0 = no budget)")
+    _check(0 <= cfg.train.ema_decay < 1, "train.ema_decay",
+           f"must be in [0, 1) (0 = no weight average; 0.999 is usual), got {cfg.train.ema_decay}")
+    _check(not cfg.eval.raw_weights_too or cfg.train.ema_decay > 0, "eval.raw_weights_too",
+           "compares the raw weights with their average: it needs train.ema_decay > 0")
     _check(cfg.eval.max_batches >= 0, "eval.max_batches", "must be >= 0")
     _check(cfg.eval.num_vis >= 0, "eval.num_vis", "must be >= 0")
     _check(cfg.eval.vis_error_max > 0, "eval.vis_error_max", "must be > 0")

@@ -60,7 +60,8 @@ from pipeline.loader import STAT_KEYS, LoaderConfig, batch_to_device, build_load
 from pipeline import storage
 from pipeline.schema import CAMERA_RINGS
 from pipeline.fileio import write_atomic
-from pipeline.train.checkpoint import CheckpointManager, CheckpointSpaceError
+from pipeline.train.checkpoint import CheckpointError, CheckpointManager, CheckpointSpaceError
+from pipeline.train.ema import EMA_FILE, WeightAverage
 from pipeline.train.config import ConfigError, OptimConfig, TrainConfig, check_weight_files, flatten, to_yaml
 from pipeline.train.errors import DataError, UserError
 from pipeline.train.evaluate import EvalSpec, PartialEvaluationError, check_complete, evaluate, publish
@@ -552,7 +553,8 @@ class Training:
 
     def __init__(self, *, cfg: TrainConfig, acc, stop: StopSignal, plan: RunPlan, train_loader, val_loader,
                  steps_per_epoch: int, total_steps: int, stop_step: int, schedule, model, core, optimizer, loss_fn,
-                 sam, ckpt: CheckpointManager, tracker: Tracker, state: TrainState, result: TrainResult):
+                 sam, ckpt: CheckpointManager, tracker: Tracker, state: TrainState, result: TrainResult,
+                 ema: WeightAverage | None = None):
         self.cfg, self.acc, self.stop, self.plan = cfg, acc, stop, plan
         self.run_dir, self.resume_from = plan.run_dir, plan.resume_from
         self.cameras = list(CAMERA_RINGS[cfg.data.dataset])
@@ -562,6 +564,7 @@ class Training:
         self.model = model  # prepared (DDP / DeepSpeed / compiled): the training forward
         self.core = core  # the plain SemiSMD module: evaluation, SAM features, parameter digest
         self.optimizer, self.loss_fn, self.sam = optimizer, loss_fn, sam
+        self.ema = ema  # the weight average (train.ema_decay), or None; what every evaluation evaluates
         self.ckpt, self.tracker = ckpt, tracker
         self.state, self.result = state, result  # step counters (checkpointed); what run() returns
         self.config_yaml = to_yaml(cfg)
@@ -730,6 +733,8 @@ class Training:
         elif not skipped:
             self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
+        if self.ema is not None and not skipped:
+            self.ema.update(self.core)
         if not skipped and math.isfinite(norm_v):
             self.window.grad_norm_max = max(self.window.grad_norm_max, norm_v)
         self.state.train_seconds += time.perf_counter() - t_step
@@ -813,8 +818,14 @@ class Training:
         shared with jobs/evaluate.py); rank 0 writes eval/step-*.json and .md and logs the metrics.
         Returns the ``EvalResult``.  Collective."""
         acc, cfg = self.acc, self.cfg
-        res = evaluate(self.core, self.val_loader, acc, EvalSpec.from_config(cfg), step=step,
-                       vis_dir=self.run_dir / "vis", autocast=acc.autocast, progress=cfg.train.progress_bar)
+        spec = EvalSpec.from_config(cfg)
+        raw = None
+        if self.ema is not None and cfg.eval.raw_weights_too:  # the same pass over the raw weights, no mosaics
+            raw = evaluate(self.core, self.val_loader, acc, spec, step=step, autocast=acc.autocast,
+                           progress=cfg.train.progress_bar).metrics
+        with self.ema.applied(self.core) if self.ema is not None else contextlib.nullcontext():
+            res = evaluate(self.core, self.val_loader, acc, spec, step=step, vis_dir=self.run_dir / "vis",
+                           autocast=acc.autocast, progress=cfg.train.progress_bar)
         self.result.eval_metrics = res.metrics
         pose = self.pose_since_eval
         if self.world > 1:
@@ -823,12 +834,20 @@ class Training:
         self.pose_since_eval = torch.zeros_like(self.pose_since_eval)
         train_pose = ({"trans_err_m": t_m / n, "rot_err_deg": r_deg / n, "batches": int(n)} if n else None)
         if acc.is_main_process:
-            self.console.line(res.summary())
+            self.console.line(res.summary() + (f" (the weight average, {self.ema.updates} updates)"
+                                               if self.ema is not None else ""))
+            if raw is not None:
+                self.console.line("raw weights: " + ", ".join(
+                    f"{k} {raw[k]:.4f}" for k in ("val_dense/all/abs_rel", "val/all/abs_rel", "val/pose/trans_err_m")
+                    if raw.get(k) is not None))
+                self.tracker.log_metrics({f"raw_weights/{k}": v for k, v in raw.items() if v is not None}, step)
             if train_pose:
                 self.console.line(f"pose on the training pairs since the last evaluation ({int(n)} batches, train "
                                   f"mode): translation {t_m / n:.4f} m, rotation {r_deg / n:.4f} deg")
             publish(res, self.run_dir / "eval" / f"step-{step:08d}", self.tracker,
-                    extra={"train_minutes": self.state.train_seconds / 60.0, "train_pose": train_pose})
+                    extra={"train_minutes": self.state.train_seconds / 60.0, "train_pose": train_pose,
+                           "weights": "ema" if self.ema is not None else "raw",
+                           **({"raw_weights": raw} if raw is not None else {})})
         return res
 
     def _save(self, step: int) -> None:
@@ -838,7 +857,12 @@ class Training:
         train_state["seed"] = self.cfg.train.seed
         train_state["steps_per_epoch"] = self.steps_per_epoch
         train_state["loss_balance"] = self.loss_fn.state_dict()  # running magnitudes (loss.balance_momentum)
-        path = self.ckpt.save(step, train_state, self.config_yaml, before_publish=lambda: self.tracker.spool(step))
+        write_extra = None
+        if self.ema is not None:
+            train_state["ema_updates"] = self.ema.updates
+            write_extra = lambda folder: self.ema.save(folder / EMA_FILE)  # noqa: E731
+        path = self.ckpt.save(step, train_state, self.config_yaml, before_publish=lambda: self.tracker.spool(step),
+                              write_extra=write_extra)
         self.last_saved = step
         self.tracker.send_spool()
         if self.main:
@@ -973,6 +997,7 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
                 print(f"warning: the checkpoint had {loaded['steps_per_epoch']} steps per epoch, the data now gives "
                       f"{steps_per_epoch}: the step count continues, but the position in the epoch is not the "
                       f"one the interrupted run would have reached", flush=True)
+    ema = _weight_average(cfg, core, plan.resume_from, loaded if plan.resume_from is not None else None, main)
     result = TrainResult(run_dir=plan.run_dir, status="RUNNING", step=state.step, epoch=state.epoch,
                          samples_seen=state.samples_seen, steps_per_epoch=steps_per_epoch, total_steps=total_steps,
                          mlflow_run_id=None, tracking_uri=tracking_uri, resumed_from=plan.resume_from)
@@ -980,7 +1005,29 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
                     steps_per_epoch=steps_per_epoch, total_steps=total_steps, stop_step=stop_step, schedule=schedule,
                     model=model, core=core, optimizer=optimizer, loss_fn=loss_fn,
                     sam=core.sam_features if (cfg.loss.use_semantic and cfg.model.use_sam) else None,
-                    ckpt=ckpt, tracker=tracker, state=state, result=result)
+                    ckpt=ckpt, tracker=tracker, state=state, result=result, ema=ema)
+
+
+def _weight_average(cfg: TrainConfig, core: torch.nn.Module, resume_from: Path | None, loaded: dict | None,
+                    main: bool) -> WeightAverage | None:
+    """The weight average of ``train.ema_decay`` (None when 0): a resume continues the checkpoint's
+    (``ema.safetensors``, ``ema_updates``); a checkpoint without one starts it from its weights."""
+    saved = resume_from / EMA_FILE if resume_from is not None else None
+    if cfg.train.ema_decay <= 0:
+        if saved is not None and saved.is_file() and main:
+            print(f"note: {saved} (a weight average) is not continued: train.ema_decay is 0 in this launch", flush=True)
+        return None
+    ema = WeightAverage(core, cfg.train.ema_decay)
+    if saved is not None:
+        if saved.is_file():
+            try:
+                ema.load(saved, int(loaded.get("ema_updates", 0)))
+            except ValueError as e:
+                raise CheckpointError(str(e)) from None
+        elif main:
+            print(f"note: {resume_from} holds no weight average ({EMA_FILE}): train.ema_decay={cfg.train.ema_decay:g} "
+                  f"starts one from its weights", flush=True)
+    return ema
 
 
 def _open_run(t: Training) -> None:
