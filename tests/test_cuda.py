@@ -145,3 +145,31 @@ def test_benchmark_cuda_path_writes_gpu_memory_figures(tmp_path):
         r = e["result"]
         assert "error" not in r, r
         assert r["device"] == "cuda" and r["amp"] == "bf16" and r["peak_allocated_mib"] > 0 and r["ms"] > 0
+
+
+def test_the_weight_average_of_bf16_weights_on_the_gpu_is_the_cpu_average_of_them():
+    """The average (train.ema_decay) of weights that live on the GPU in bf16, as under DeepSpeed's bf16
+    mode: kept in fp32 on the device, equal to the CPU's average of the same bf16 values, and copied
+    into and out of the bf16 network exactly.  Bugs caught: the shadow kept in bf16 (updates of
+    (1 - d) w below bf16's resolution vanish), kept on the CPU, or the copy-back rounding the weights."""
+    from pipeline.train.ema import WeightAverage
+
+    torch.manual_seed(0)
+    cpu = torch.nn.Sequential(torch.nn.Linear(8, 8), torch.nn.BatchNorm1d(8)).to(torch.bfloat16)
+    gpu = torch.nn.Sequential(torch.nn.Linear(8, 8), torch.nn.BatchNorm1d(8)).to(DEV, torch.bfloat16)
+    gpu.load_state_dict(cpu.state_dict())
+    a, b = WeightAverage(cpu, 0.999), WeightAverage(gpu, 0.999)
+    for _ in range(50):
+        with torch.no_grad():
+            for p in cpu.parameters():
+                p.add_(torch.randn_like(p) * 0.01)
+        gpu.load_state_dict(cpu.state_dict())
+        a.update(cpu)
+        b.update(gpu)
+    for k, v in a.shadow.items():
+        assert b.shadow[k].device.type == "cuda" and b.shadow[k].dtype == torch.float32
+        torch.testing.assert_close(b.shadow[k].cpu(), v, rtol=1e-6, atol=1e-7)
+    before = {k: v.clone() for k, v in gpu.state_dict().items()}
+    with b.applied(gpu):
+        pass
+    assert all(torch.equal(v, before[k]) for k, v in gpu.state_dict().items())

@@ -286,3 +286,29 @@ def test_exports_hold_the_weights_asked_for_and_say_which(ema_run, tmp_path, cap
     assert export.main(["--run", str(ema_run["plain"].run_dir), "--out", str(tmp_path / "none"),
                         "--weights", "ema"]) == 2
     assert "ema.safetensors" in capsys.readouterr().err and not (tmp_path / "none").exists()
+
+
+def test_the_learning_benchmark_reads_both_weights_of_one_step_and_their_swing(ema_run):
+    """The benchmark's points of a run with the average carry the raw weights' figures of the same
+    evaluation (from its JSON's raw_weights), and its comparison rows are the closed forms of those
+    series.  Bugs caught: the two read swapped, the swing taken over the wrong series or as a signed mean."""
+    from pipeline.bench.learning import read_points, weight_average_rows
+
+    run_dir = ema_run["ema"].run_dir
+    pts = read_points(run_dir)
+    assert [p["step"] for p in pts] == [1, 2, 3] and all(p["weights"] == "ema" for p in pts)
+    for p in pts:
+        doc = json.loads((run_dir / "eval" / f"step-{p['step']:08d}.json").read_text())
+        assert p["dense_abs_rel"] == doc["metrics"]["val_dense/all/abs_rel"]
+        assert p["raw"]["dense_abs_rel"] == doc["raw_weights"]["val_dense/all/abs_rel"]
+        assert p["raw"]["trans_cm"] == pytest.approx(100 * doc["raw_weights"]["val/pose/trans_err_m"])
+    fake = {"variants": {"v": {"points": [
+        {"step": 0, "dense_abs_rel": 0.9, "raw": {"dense_abs_rel": 0.9}},
+        {"step": 10, "dense_abs_rel": 0.5, "raw": {"dense_abs_rel": 0.6}},
+        {"step": 20, "dense_abs_rel": 0.4, "raw": {"dense_abs_rel": 0.2}},
+        {"step": 30, "dense_abs_rel": 0.3, "raw": {"dense_abs_rel": 0.5}}]}}}
+    r = weight_average_rows(fake)["v"]
+    assert r["evals"] == 3  # step 0 left out
+    assert r["avg"]["swing"] == pytest.approx(0.1) and r["raw"]["swing"] == pytest.approx((0.4 + 0.3) / 2)
+    assert r["avg"]["last3"] == pytest.approx(0.4) and r["raw"]["mean"] == pytest.approx(1.3 / 3)
+    assert r["raw"]["end"] == 0.5

@@ -34,7 +34,9 @@ data position is (epoch = step // steps_per_epoch, then the first
 ``step - epoch_start`` steps' batches of that epoch are drawn and dropped; the
 loader's order depends only on seed and epoch), and torch's global RNG is
 re-seeded from (seed, step, rank) before every step, so nothing depends on
-how many random numbers earlier code (e.g. DataLoader start-up) consumed.
+how many random numbers earlier code (e.g. DataLoader start-up) consumed.  The
+weight average (``train.ema_decay``, ``pipeline/train/ema.py``) follows every
+applied step, travels in the checkpoint, and is what every evaluation evaluates.
 """
 from __future__ import annotations
 
