@@ -146,6 +146,8 @@ def test_two_process_ddp_run_stopped_by_sigterm_on_one_rank_then_resumed(tmp_pat
         "--schedule.warmup_epochs", "0.5", "--optim.lr", "1e-4",
         "--eval.every_steps", "2", "--eval.num_vis", "1",
         "--checkpoint.every_steps", "2", "--checkpoint.keep_last", "1",
+        "--train.ema_decay", "0.9",  # the weight average: kept alike on both ranks, saved by rank 0, resumed
+        "--eval.raw_weights_too", "true",
     ]
     env = child_env()
     ckpts = tmp_path / "runs" / "synthetic" / "ddp" / "checkpoints"
@@ -228,6 +230,26 @@ def test_two_process_ddp_run_stopped_by_sigterm_on_one_rank_then_resumed(tmp_pat
     st = json.loads((ckpts / "step-00000004" / "train_state.json").read_text())
     assert st["world_size"] == 2 and len(st["rng"]) == 2 and st["mlflow_run_id"] == r0["run_id"]
     assert (ckpts / "step-00000004" / "random_states_1.pkl").is_file()
+    # the weight average: 4 updates across the two launches.  The two ranks' in-loop evaluation (each rank
+    # its share of the samples, with its own copy of the weights) equals one process evaluating what rank 0
+    # saved, for the average and for the raw weights.  Bugs caught: a rank whose average was not resumed or
+    # not updated like rank 0's; a rank evaluating with BatchNorm statistics of its own (its running
+    # statistics follow its own batches under DDP) instead of rank 0's, which the checkpoint holds.
+    assert st["ema_updates"] == 4 and (ckpts / "step-00000004" / "ema.safetensors").is_file()
+    in_loop = json.loads((tmp_path / "runs" / "synthetic" / "ddp" / "eval" / "step-00000004.json").read_text())
+    assert in_loop["weights"] == "ema"
+    for weights, figures in (("ema", in_loop["metrics"]), ("raw", in_loop["raw_weights"])):
+        report = tmp_path / f"job-{weights}"
+        done = subprocess.run([sys.executable, str(REPO / "jobs" / "evaluate.py"), "--checkpoint",
+                               str(ckpts / "step-00000004"), "--shards", str(shards), "--out", str(report),
+                               "--num-workers", "0", "--no-mlflow", "--no-progress", "--weights", weights],
+                              cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stdout + done.stderr
+        one = json.loads((report / "metrics.json").read_text())
+        assert one["model"]["weights"] == weights and one["samples"] == 3
+        for k, v in figures.items():
+            if v is not None:
+                assert one["metrics"][k] == pytest.approx(v, rel=1e-9, abs=1e-12), (weights, k)
 
 
 @pytest.mark.slow  # one two-process launch (under a minute): CI's slow tier

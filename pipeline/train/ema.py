@@ -54,6 +54,8 @@ class WeightAverage:
             raise ValueError(f"WeightAverage: decay must be in (0, 1), got {decay}")
         self.decay = float(decay)
         self.names = averaged_names(model)
+        buffers = {n for n, _ in model.named_buffers()}
+        self.buffer_names = [n for n in self.names if n in buffers]  # BatchNorm's statistics: rank-local under DDP
         live = model.state_dict(keep_vars=True)
         self.shadow = {n: live[n].detach().float().clone() for n in self.names}
         self.updates = 0

@@ -820,6 +820,7 @@ class Training:
         shared with jobs/evaluate.py); rank 0 writes eval/step-*.json and .md and logs the metrics.
         Returns the ``EvalResult``.  Collective."""
         acc, cfg = self.acc, self.cfg
+        self._buffers_from_rank0()
         spec = EvalSpec.from_config(cfg)
         raw = None
         if self.ema is not None and cfg.eval.raw_weights_too:  # the same pass over the raw weights, no mosaics
@@ -851,6 +852,29 @@ class Training:
                            "weights": "ema" if self.ema is not None else "raw",
                            **({"raw_weights": raw} if raw is not None else {})})
         return res
+
+    def _buffers_from_rank0(self) -> None:
+        """Every rank's BatchNorm statistics (and their average's) made rank 0's, before an evaluation.
+        Collective.  Under DDP each rank's running statistics follow its own batches (DDP sends rank 0's
+        at the start of each forward, and the forward moves them again), so without this each rank would
+        evaluate its share of the samples with statistics of its own, not the ones rank 0 saves and
+        ``jobs/evaluate.py`` reads."""
+        if self.world == 1:
+            return
+        import torch.distributed as dist
+
+        tensors = [b for b in self.core.buffers() if b.is_floating_point()]
+        if self.ema is not None:
+            tensors += [self.ema.shadow[n] for n in self.ema.buffer_names]
+        if not tensors:
+            return
+        flat = torch.cat([t.detach().reshape(-1).to(torch.float64) for t in tensors])
+        dist.broadcast(flat, src=0)
+        offset = 0
+        with torch.no_grad():
+            for t in tensors:
+                t.copy_(flat[offset:offset + t.numel()].view(t.shape).to(t.dtype))
+                offset += t.numel()
 
     def _save(self, step: int) -> None:
         """Checkpoint ``step`` (collective); the metrics it makes durable are spooled in the run folder
