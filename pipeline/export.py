@@ -7,8 +7,8 @@ state besides the weights.  An **export** is what a user ships or evaluates::
         model.safetensors   the network's state dict (safetensors: no pickle)
         config.yaml         the run's TrainConfig (data.dataset, model.*, eval.*)
         export.json         {"format": "semismd-model", "version": 1, "step", "source_checkpoint",
-                             "run_dir", "mlflow_run_id", "tracking_uri", "sha256" (of
-                             model.safetensors), "parameters", "created"}
+                             "run_dir", "mlflow_run_id", "tracking_uri", "weights" ("ema"
+                             or "raw"), "sha256" (of model.safetensors), "parameters", "created"}
 
 ``load_model`` reads an export, a complete checkpoint folder, or a run folder (its newest
 complete checkpoint), so ``jobs/evaluate.py`` and ``jobs/infer.py`` take any of them.  A checkpoint
@@ -238,16 +238,16 @@ def load_model(run: str | os.PathLike | None = None, checkpoint: str | os.PathLi
                                    f" only (export.json weights={held!r}); export the checkpoint again with "
                                    f"--weights {weights}")
         cfg = _load_cfg(path / EXPORT_CONFIG)
-        weights = path / WEIGHTS
-        if not weights.is_file():
+        weights_file = path / WEIGHTS
+        if not weights_file.is_file():
             raise ModelSourceError(f"export {str(path)!r}: {WEIGHTS} is missing")
-        digest = sha256_file(weights)
+        digest = sha256_file(weights_file)
         if digest != meta["sha256"]:
             raise ModelSourceError(f"export {str(path)!r}: {WEIGHTS} is damaged (sha256 {digest[:12]}..., "
                                    f"{EXPORT_META} records {meta['sha256'][:12]}...)")
         from safetensors.torch import load_file
 
-        model = build_model(cfg, load_file(str(weights)), f"export {str(path)!r}")
+        model = build_model(cfg, load_file(str(weights_file)), f"export {str(path)!r}")
         run_dir = Path(meta["run_dir"]) if meta.get("run_dir") else None
         return LoadedModel(model, cfg, int(meta["step"]), kind, path, run_dir, meta.get("mlflow_run_id"),
                            meta.get("tracking_uri"), held)
