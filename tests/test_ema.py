@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from synthetic_shards import build_shards
 from safetensors.torch import load_file
 
 from pipeline.train import trainer as tr
@@ -16,7 +17,6 @@ from pipeline.train.config import ConfigError, load_config
 from pipeline.train.ema import WeightAverage
 
 REPO = Path(__file__).resolve().parents[1]
-H, W = 64, 96
 DECAY = 0.15  # with the warm-up min(decay, (1+n)/(10+n)): d = 0.1, 0.15, 0.15, ... (the cap shows from n = 1)
 
 
@@ -98,24 +98,12 @@ def test_a_weight_average_the_config_cannot_have_is_refused_by_name(over, key):
 # ----------------------------------------------------------------------------- in training
 
 
-def _build(root: Path, split: str, scenes: int, frames: int, per_shard: int, limit: int = 0) -> None:
-    from pipeline.sources.synthetic import SyntheticWorld
-    from pipeline.writer import write_shards
-
-    class Limited(SyntheticWorld):
-        def specs(self):
-            return super().specs()[:limit] if limit else super().specs()
-
-    write_shards(Limited(scenes=scenes, frames_per_scene=frames, height=H, width=W, seed=0, split=split),
-                 root / split, samples_per_shard=per_shard, progress=False)
-
-
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
     """3 training samples in 2 shards, 2 validation samples."""
     root = tmp_path_factory.mktemp("ema-shards")
-    _build(root, "train", 2, 2, 2, limit=3)
-    _build(root, "val", 1, 2, 1)
+    build_shards(root, "train", 2, 2, 2, limit=3)
+    build_shards(root, "val", 1, 2, 1)
     return root
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from synthetic_shards import build_shards
 
 from pipeline.train.config import load_config
 from pipeline.train.evaluate import EvalSpec, evaluate, flip_post_process
@@ -164,26 +165,13 @@ def test_flip_post_processing_blends_the_mirrored_pass_as_surrounddepth():
     assert torch.allclose(flip_post_process(torch.ones(3, W), torch.ones(3, W)), torch.ones(3, W))
 
 
-def _build(root: Path, split: str, scenes: int, frames: int, per_shard: int, limit: int = 0) -> Path:
-    from pipeline.sources.synthetic import SyntheticWorld
-    from pipeline.writer import write_shards
-
-    class Limited(SyntheticWorld):
-        def specs(self):
-            return super().specs()[:limit] if limit else super().specs()
-
-    write_shards(Limited(scenes=scenes, frames_per_scene=frames, height=H, width=W, seed=0, split=split),
-                 root / split, samples_per_shard=per_shard, progress=False)
-    return root / split
-
-
 def test_mosaics_show_the_same_fixed_samples_whatever_the_worker_interleaving(tmp_path):
     """Two shards of two samples: two workers deliver a, c, b, d; one worker a, b, c, d.  The
     mosaics must be of the manifest's first keys either way (they were of the first batches seen)."""
     from pipeline.loader import LoaderConfig, build_loader
     from pipeline.writer import read_manifest
 
-    val = _build(tmp_path, "val", 2, 2, 2)
+    val = build_shards(tmp_path, "val", 2, 2, 2)
     first = [k for e in read_manifest(val)["shards"] for k in e["keys"]][:2]
     for workers in (1, 2):
         loader = build_loader(LoaderConfig(shards=str(val), batch_size=1, num_workers=workers, train=False))
@@ -206,8 +194,8 @@ def trained(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("evaljob")
     shards = root / "shards"
-    _build(shards, "train", 1, 2, 1, limit=1)
-    _build(shards, "val", 1, 3, 1)
+    build_shards(shards, "train", 1, 2, 1, limit=1)
+    build_shards(shards, "val", 1, 3, 1)
     uri = f"sqlite:///{root / 'mlflow.db'}"
     old = os.environ.get("MLFLOW_TRACKING_URI")
     os.environ["MLFLOW_TRACKING_URI"] = uri

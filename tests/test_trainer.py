@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from synthetic_shards import build_shards
 
 from pipeline.train.config import load_config
 from pipeline.train import trainer as tr
@@ -19,26 +20,14 @@ REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 96
 
 
-def _build(root: Path, split: str, scenes: int, frames: int, per_shard: int, limit: int = 0) -> None:
-    from pipeline.sources.synthetic import SyntheticWorld
-    from pipeline.writer import write_shards
-
-    class Limited(SyntheticWorld):
-        def specs(self):
-            return super().specs()[:limit] if limit else super().specs()
-
-    write_shards(Limited(scenes=scenes, frames_per_scene=frames, height=H, width=W, seed=0, split=split),
-                 root / split, samples_per_shard=per_shard, progress=False)
-
-
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
     """one/: 1 train sample (the batch to overfit), 2 val samples in 2 shards.
     three/: 3 train samples in 2 shards (shuffled epochs for the resume test)."""
     root = tmp_path_factory.mktemp("shards")
-    _build(root / "one", "train", 1, 2, 1, limit=1)
-    _build(root / "one", "val", 1, 2, 1)
-    _build(root / "three", "train", 2, 2, 2, limit=3)
+    build_shards(root / "one", "train", 1, 2, 1, limit=1)
+    build_shards(root / "one", "val", 1, 2, 1)
+    build_shards(root / "three", "train", 2, 2, 2, limit=3)
     return root
 
 
