@@ -349,3 +349,81 @@ def test_train_lidar_gives_the_training_worlds_a_denser_lidar_and_leaves_validat
 # does not reach yet: docs/benchmarks.md, the learning benchmark.
 LEARN_120 = {"dense_abs_rel": 0.57, "dense_a1": 0.30, "trans_cm": 80.0, "abs_rel": 0.52}
 LEARN_400 = {"dense_abs_rel": 0.50, "dense_a1": 0.50, "trans_cm": 82.0, "abs_rel": 0.45}
+
+
+def _result(started, variants, *, extra=(), height=64, mean_val_cm=42.4):
+    """A learning-benchmark JSON as main() writes it: variants {key: (variant, overrides, [(step, dense)])}."""
+    def pt(step, dense):
+        return {"step": step, "minutes": step / 60, "dense_abs_rel": dense, "dense_a1": 0.5, "abs_rel": dense - 0.05,
+                "a1": 0.6, "trans_cm": 45.0, "rot_deg": 0.2, "spread_cm": 0.0, "train_trans_cm": 40.0}
+
+    cfg = {"minutes": 30.0, "height": height, "width": 96, "train_seed": 0, "val_seed": 1, "train_pairs": 1024,
+           "val_pairs": 32, "train_lidar": None, "started": started, "extra": list(extra),
+           "motion_baselines": {"mean": {"train_cm": 35.5, "val_cm": mean_val_cm}}}
+    return {"config": cfg, "variants": {k: {"variant": name, "repeat": 1, "overrides": list(over),
+                                            "points": [pt(*x) for x in pts]}
+                                        for k, (name, over, pts) in variants.items()}}
+
+
+def test_report_compares_variants_of_several_invocations_and_counts_a_variant_again_as_another_run(
+        tmp_path, capsys):
+    """--report A.json B.json prints one comparison of invocations run at different hours: the
+    equal-steps table takes the common step over both files (here 1,500, B's variant's end, so A's
+    variant is read at its evaluation at 1,400, not its end at 1,800), and ``full`` measured in both
+    with the same recipe is two runs of it (``full``, ``full.2``: the summary's mean of their ends is
+    the closed form 0.35).  Bugs it catches: a file's variants replacing the other's (one run of
+    ``full``), the equal-steps row taken per file, not over the merged set."""
+    sys.path.insert(0, str(REPO / "jobs"))
+    import benchmark_learning
+    from pipeline.bench.learning import at_equal_steps, merge_results, summary
+
+    ema = ["schedule.warmup_epochs=0.03125", "train.ema_decay=0.995"]
+    a = tmp_path / "a.json"
+    a.write_text(json.dumps(_result("20261223-194330", {
+        "full": ("full", [], [(0, 0.71), (1400, 0.41), (1800, 0.30)])}, extra=ema)))
+    b = tmp_path / "b.json"
+    b.write_text(json.dumps(_result("20261224-000000", {
+        "no_sam": ("no_sam", ["--set", "model.use_sam=false"], [(0, 0.71), (900, 0.5), (1500, 0.45)]),
+        "full": ("full", [], [(0, 0.71), (1000, 0.52), (1600, 0.40)])}, extra=ema)))
+    merged = merge_results([a, b])
+    assert list(merged["variants"]) == ["full", "no_sam", "full.2"]
+    assert merged["variants"]["full.2"]["repeat"] == 2 and merged["variants"]["full.2"]["source"] == str(b)
+    S, pts = at_equal_steps(merged)
+    assert S == 1500 and pts["full"]["step"] == 1400 and pts["no_sam"]["step"] == 1500 and pts["full.2"]["step"] == 1000
+    s = summary(merged)
+    assert s["full"]["runs"] == 2 and s["full"]["dense_end"] == pytest.approx(0.35)
+
+    assert benchmark_learning.main(["--report", str(a), str(b)]) == 0
+    out = capsys.readouterr().out
+    assert "step 1500" in out and "over the repeats" in out and str(a) in out and "train.ema_decay=0.995" in out
+
+
+@pytest.mark.parametrize("case", ["other worlds", "other recipe", "same invocation", "damaged", "no points"])
+def test_report_refuses_results_that_cannot_be_compared_naming_the_file(tmp_path, capsys, case):
+    """Exit 2 and a message naming the file and what differs: results on other worlds (a size, or the
+    worlds' own trajectories: the motion baselines differ), one name for two recipes (``full`` with and
+    without the weight average is not two runs of one variant), the same invocation given twice (its
+    runs would count as repeats of themselves), a damaged file, an entry without points."""
+    sys.path.insert(0, str(REPO / "jobs"))
+    import benchmark_learning
+
+    a = tmp_path / "a.json"
+    a.write_text(json.dumps(_result("s1", {"full": ("full", [], [(0, 0.7), (100, 0.5)])})))
+    b = tmp_path / "b.json"
+    other, expect = {
+        "other worlds": (_result("s2", {"x": ("x", [], [(0, 0.7)])}, height=128), "config.height is 128"),
+        "other recipe": (_result("s2", {"full": ("full", [], [(0, 0.7)])}, extra=["train.ema_decay=0.995"]),
+                         "variant 'full' was trained with train.ema_decay=0.995"),
+        "same invocation": (_result("s1", {"x": ("x", [], [(0, 0.7)])}), "the same invocation"),
+        "damaged": (None, "not JSON"),
+        "no points": ({"config": {}, "variants": {"full": {"variant": "full"}}}, "variants.full has no 'points'"),
+    }[case]
+    if case == "other worlds":  # and worlds of the same size but other trajectories
+        c = tmp_path / "c.json"
+        c.write_text(json.dumps(_result("s3", {"x": ("x", [], [(0, 0.7)])}, mean_val_cm=40.0)))
+        assert benchmark_learning.main(["--report", str(a), str(c)]) == 2
+        assert f"{c}: config.motion_baselines" in capsys.readouterr().err
+    b.write_text('{"config": {' if other is None else json.dumps(other))
+    assert benchmark_learning.main(["--report", str(a), str(b)]) == 2
+    err = capsys.readouterr().err
+    assert str(b) in err and expect in err, err

@@ -22,6 +22,12 @@ it the other hour.  The first run of a variant keeps its name in the JSON, the l
 gives, per variant over its runs, the mean, lowest and highest dense AbsRel at the end and the
 mean of the median of the last three evaluations.
 
+``--report A.json B.json ...`` trains nothing: it prints the tables of results that earlier
+invocations wrote, as one comparison (:func:`merge_results`: the files must hold the same worlds; a
+variant that comes again with the same recipe is another run of it, ``NAME.2``, and the summary
+averages its runs; the same name with another recipe is refused).  What a long comparison needs
+when its variants do not fit one sitting: the tables at equal steps read across the invocations.
+
 ``--train-lidar BEAMSxFIRINGS`` renders the training worlds with a LiDAR of that resolution (its own
 shard folder; the validation worlds keep theirs): ``64x2048`` puts returns on ~64 % of a 64x96 image,
 so the depth loss becomes nearly dense supervision, the ceiling of what the depth network learns in
@@ -331,6 +337,98 @@ def table_equal_steps(result: dict) -> str:
     return "\n".join(lines)
 
 
+# What makes two invocations' results comparable: the same worlds at the same size (the baselines are
+# computed from the worlds' trajectories, so they fingerprint the worlds themselves, not only their counts).
+SAME_WORLDS = ("height", "width", "train_seed", "val_seed", "train_pairs", "val_pairs", "train_lidar",
+               "motion_baselines")
+
+
+class ReportError(ValueError):
+    """A result file that cannot be read, or cannot be compared with the others (the message names it)."""
+
+
+def merge_results(paths: list[Path]) -> dict:
+    """Several invocations' JSON results as one, so that the tables compare variants measured in
+    different invocations (different hours or sessions: read them at equal steps).
+
+    Every file must hold the same worlds (``SAME_WORLDS`` of its ``config``).  A variant that comes
+    again with the same recipe (its ``overrides`` and the invocation's ``--set`` extras) is another run
+    of it and becomes ``NAME.2`` ..., as ``--repeats`` names them, so the summary averages the runs;
+    the same name with another recipe is refused.  The merged ``config`` is the first file's, with
+    ``sources``: [{"path", "started", "minutes", "extra", "variants": [keys]}]; each merged variant
+    records its ``source`` and ``extra``.  Raises :class:`ReportError`."""
+    merged: dict | None = None
+    first = None
+    recipes: dict[str, tuple] = {}  # variant name -> (recipe, the file it came from)
+    for path in map(Path, paths):
+        try:
+            r = json.loads(path.read_text())
+        except OSError as e:
+            raise ReportError(f"{path}: cannot read it: {e.strerror or e}") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise ReportError(f"{path}: not JSON ({e})") from None
+        if (not isinstance(r, dict) or not isinstance(r.get("config"), dict)
+                or not isinstance(r.get("variants"), dict)):
+            raise ReportError(f"{path}: not a learning-benchmark result (it needs 'config' and 'variants')")
+        for key, v in r["variants"].items():
+            if not isinstance(v, dict) or not isinstance(v.get("points"), list):
+                raise ReportError(f"{path}: variants.{key} has no 'points' list")
+        cfg = r["config"]
+        if merged is not None:
+            same = [s["path"] for s in merged["config"]["sources"] if s["started"] == cfg.get("started")]
+            if same:  # its runs would count twice, as repeats of themselves
+                raise ReportError(f"{path}: the same invocation (started {cfg.get('started')}) as {same[0]}")
+        if merged is None:
+            merged, first = {"config": {**cfg, "sources": []}, "variants": {}}, path
+        else:
+            for k in SAME_WORLDS:
+                if cfg.get(k) != merged["config"].get(k):
+                    raise ReportError(f"{path}: config.{k} is {cfg.get(k)!r} where {first} has "
+                                      f"{merged['config'].get(k)!r}: measured on other worlds, not comparable")
+        extra = list(cfg.get("extra") or [])
+        keys = []
+        for key, v in r["variants"].items():
+            name = v.get("variant", key)
+            recipe = (tuple(v.get("overrides") or []), tuple(extra))
+            if name in recipes and recipes[name][0] != recipe:
+                raise ReportError(f"{path}: variant {name!r} was trained with {_recipe_text(recipe)} but in "
+                                  f"{recipes[name][1]} with {_recipe_text(recipes[name][0])}: another recipe "
+                                  f"under the same name")
+            recipes.setdefault(name, (recipe, path))
+            repeat = 1 + sum(1 for w in merged["variants"].values() if w["variant"] == name)
+            new_key = name if repeat == 1 else f"{name}.{repeat}"
+            merged["variants"][new_key] = {**v, "variant": name, "repeat": repeat, "source": str(path),
+                                           "extra": extra}
+            keys.append(new_key)
+        merged["config"]["sources"].append({"path": str(path), "started": cfg.get("started"),
+                                            "minutes": cfg.get("minutes"), "extra": extra, "variants": keys})
+    if merged is None:
+        raise ReportError("no result files given")
+    return merged
+
+
+def _recipe_text(recipe: tuple) -> str:
+    over, extra = recipe
+    return " ".join(over + extra) or "the recipe as shipped"
+
+
+def report(result: dict) -> str:
+    """The tables of a (merged) result: per variant at its end, at equal steps, the weight average
+    against the raw weights where both were read, and the summary over the runs of a variant where
+    there are several."""
+    lines = []
+    for s in result["config"].get("sources", []):
+        lines.append(f"{s['path']}: started {s['started']}, {s['minutes']} minutes a variant, "
+                     f"{' '.join(s['extra']) or 'no --set'}: {', '.join(s['variants'])}")
+    parts = ["\n".join(lines)] if lines else []
+    parts += [table(result), table_equal_steps(result)]
+    if weight_average_rows(result):
+        parts.append(table_weight_average(result))
+    if any(v.get("repeat", 1) > 1 for v in result["variants"].values()):
+        parts.append(table_summary(result))
+    return "\n\n".join(parts)
+
+
 def parser(doc: str = __doc__) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=doc.split("\n\n")[0], allow_abbrev=False)
     p.add_argument("--minutes", type=float, default=30.0, help="training wall-clock budget per variant")
@@ -359,11 +457,26 @@ def parser(doc: str = __doc__) -> argparse.ArgumentParser:
     p.add_argument("--plot", default=None, help="PNG path (default: next to --json)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="extra config override for every variant (repeatable)")
+    p.add_argument("--report", nargs="+", default=None, metavar="JSON",
+                   help="train nothing: print the tables of these results (earlier invocations' --json on the "
+                        "same worlds) as one comparison, a variant that comes again as another run of it; "
+                        "with --plot, plot them too")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    if args.report is not None:
+        try:
+            result = merge_results([Path(x) for x in args.report])
+        except ReportError as e:
+            print(f"benchmark_learning: --report: {e}", file=sys.stderr)
+            return 2
+        print(report(result))
+        if args.plot:
+            plot(result, Path(args.plot))
+            print(f"\nwrote {args.plot}")
+        return 0
 
     import torch
 
@@ -455,10 +568,6 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\nbenchmark_learning: signal {res.signal} during variant {key}: stopped, the variants "
                   f"after it not run; wrote {json_path}", file=sys.stderr)
             return 128 + int(res.signal)
-    print("\n" + table(result) + "\n\n" + table_equal_steps(result))
-    if weight_average_rows(result):
-        print("\n" + table_weight_average(result))
-    if args.repeats > 1:
-        print("\n" + table_summary(result))
+    print("\n" + report(result))
     print(f"\nwrote {json_path} and {plot_path}")
     return 0
