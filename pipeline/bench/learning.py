@@ -358,7 +358,6 @@ def merge_results(paths: list[Path]) -> dict:
     ``sources``: [{"path", "started", "minutes", "extra", "variants": [keys]}]; each merged variant
     records its ``source`` and ``extra``.  Raises :class:`ReportError`."""
     merged: dict | None = None
-    first = None
     recipes: dict[str, tuple] = {}  # variant name -> (recipe, the file it came from)
     for path in map(Path, paths):
         try:
@@ -374,16 +373,16 @@ def merge_results(paths: list[Path]) -> dict:
             if not isinstance(v, dict) or not isinstance(v.get("points"), list):
                 raise ReportError(f"{path}: variants.{key} has no 'points' list")
         cfg = r["config"]
-        if merged is not None:
-            same = [s["path"] for s in merged["config"]["sources"] if s["started"] == cfg.get("started")]
+        if merged is None:
+            merged = {"config": {**cfg, "sources": []}, "variants": {}}
+        else:
+            sources = merged["config"]["sources"]
+            same = [s["path"] for s in sources if s["started"] == cfg.get("started")]
             if same:  # its runs would count twice, as repeats of themselves
                 raise ReportError(f"{path}: the same invocation (started {cfg.get('started')}) as {same[0]}")
-        if merged is None:
-            merged, first = {"config": {**cfg, "sources": []}, "variants": {}}, path
-        else:
             for k in SAME_WORLDS:
                 if cfg.get(k) != merged["config"].get(k):
-                    raise ReportError(f"{path}: config.{k} is {cfg.get(k)!r} where {first} has "
+                    raise ReportError(f"{path}: config.{k} is {cfg.get(k)!r} where {sources[0]['path']} has "
                                       f"{merged['config'].get(k)!r}: measured on other worlds, not comparable")
         extra = list(cfg.get("extra") or [])
         keys = []
