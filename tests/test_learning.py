@@ -244,7 +244,10 @@ def test_repeats_interleave_the_variants_each_run_in_its_own_folder_and_the_summ
     """--repeats 2 of two variants: the trainer is called full, depth_only, full, depth_only (the machine's
     speed drifts, so one variant's repeats back to back would give it another hour), each time with a
     run name of its own (the trainer refuses a run folder that exists, so a shared one would end the
-    benchmark after the first run); the JSON keys are NAME, NAME.2; the summary's figures are the
+    benchmark after the first run), the second runs with the next seed (the trainer reseeds every step
+    from the seed: one seed twice retraces the first run step for step, measured on the 30-minute
+    runs, which made the repeats copies of each other); the JSON keys are NAME, NAME.2, each with its
+    seed; the summary's figures are the
     closed-form mean, lowest and highest of the runs' ends and the mean of their last-three medians.
     A name given twice in --variants is refused (exit 2).  The trainer is replaced by one that writes
     the evaluation files a run writes (the orchestration is under test; the real trainer is in the
@@ -256,10 +259,11 @@ def test_repeats_interleave_the_variants_each_run_in_its_own_folder_and_the_summ
     from pipeline.train import trainer
 
     ends = {"full": [0.40, 0.30], "depth_only": [0.55, 0.51]}
-    calls = []
+    calls, seeds = [], []
 
     def fake_run(cfg):
         calls.append(cfg.run)
+        seeds.append(cfg.train.seed)
         name = "full" if cfg.loss.use_reprojection else "depth_only"  # depth_only switches it off
         dense = [0.7, 0.6, 0.5, ends[name][1 if cfg.run.endswith(".2") else 0]]
         run_dir = Path(cfg.runs_dir) / "synthetic" / cfg.run
@@ -280,13 +284,15 @@ def test_repeats_interleave_the_variants_each_run_in_its_own_folder_and_the_summ
                                     "--json", str(out)]) == 0
     assert [c.split("-", 2)[-1] for c in calls] == ["full", "depth_only", "full.2", "depth_only.2"]
     assert len(set(calls)) == 4
+    assert seeds == [0, 0, 1, 1]  # the recipe's seed, then the next
     res = json.loads(out.read_text())
     assert list(res["variants"]) == ["full", "depth_only", "full.2", "depth_only.2"]
     assert res["variants"]["full.2"]["variant"] == "full" and res["variants"]["full.2"]["repeat"] == 2
+    assert [v["seed"] for v in res["variants"].values()] == [0, 0, 1, 1]
     from pipeline.bench.learning import summary
 
     s = summary(res)
-    assert s["full"]["runs"] == 2 and s["full"]["dense_end"] == pytest.approx(0.35)
+    assert s["full"]["runs"] == 2 and s["full"]["seeds"] == [0, 1] and s["full"]["dense_end"] == pytest.approx(0.35)
     assert (s["full"]["dense_end_min"], s["full"]["dense_end_max"]) == (0.30, 0.40)
     # medians of the last three: full (0.6, 0.5, 0.40) -> 0.5 and (0.6, 0.5, 0.30) -> 0.5; depth_only 0.55, 0.51
     assert s["full"]["dense_last3"] == pytest.approx(0.5) and s["depth_only"]["dense_last3"] == pytest.approx(0.53)
@@ -351,8 +357,9 @@ LEARN_120 = {"dense_abs_rel": 0.57, "dense_a1": 0.30, "trans_cm": 80.0, "abs_rel
 LEARN_400 = {"dense_abs_rel": 0.50, "dense_a1": 0.50, "trans_cm": 82.0, "abs_rel": 0.45}
 
 
-def _result(started, variants, *, extra=(), height=64, mean_val_cm=42.4):
-    """A learning-benchmark JSON as main() writes it: variants {key: (variant, overrides, [(step, dense)])}."""
+def _result(started, variants, *, extra=(), height=64, mean_val_cm=42.4, seeds=None):
+    """A learning-benchmark JSON as main() writes it: variants {key: (variant, overrides, [(step, dense)])};
+    ``seeds`` {key: seed} (an entry without one is a file written before the seed was recorded)."""
     def pt(step, dense):
         return {"step": step, "minutes": step / 60, "dense_abs_rel": dense, "dense_a1": 0.5, "abs_rel": dense - 0.05,
                 "a1": 0.6, "trans_cm": 45.0, "rot_deg": 0.2, "spread_cm": 0.0, "train_trans_cm": 40.0}
@@ -361,7 +368,8 @@ def _result(started, variants, *, extra=(), height=64, mean_val_cm=42.4):
            "val_pairs": 32, "train_lidar": None, "started": started, "extra": list(extra),
            "motion_baselines": {"mean": {"train_cm": 35.5, "val_cm": mean_val_cm}}}
     return {"config": cfg, "variants": {k: {"variant": name, "repeat": 1, "overrides": list(over),
-                                            "points": [pt(*x) for x in pts]}
+                                            "points": [pt(*x) for x in pts],
+                                            **({"seed": seeds[k]} if k in (seeds or {}) else {})}
                                         for k, (name, over, pts) in variants.items()}}
 
 
@@ -370,9 +378,11 @@ def test_report_compares_variants_of_several_invocations_and_counts_a_variant_ag
     """--report A.json B.json prints one comparison of invocations run at different hours: the
     equal-steps table takes the common step over both files (here 1,500, B's variant's end, so A's
     variant is read at its evaluation at 1,400, not its end at 1,800), and ``full`` measured in both
-    with the same recipe is two runs of it (``full``, ``full.2``: the summary's mean of their ends is
-    the closed form 0.35).  Bugs it catches: a file's variants replacing the other's (one run of
-    ``full``), the equal-steps row taken per file, not over the merged set."""
+    with the same recipe and another seed is two runs of it (``full``, ``full.2``: the summary's mean
+    of their ends is the closed form 0.35); a third file written before seeds were recorded, whose
+    seed is in its --set (``train.seed=2``), is a third run (the seed is not part of the recipe).
+    Bugs it catches: a file's variants replacing the other's (one run of ``full``), the equal-steps
+    row taken per file, not over the merged set, the seed's --set counted as another recipe."""
     sys.path.insert(0, str(REPO / "jobs"))
     import benchmark_learning
     from pipeline.bench.learning import at_equal_steps, merge_results, summary
@@ -384,10 +394,11 @@ def test_report_compares_variants_of_several_invocations_and_counts_a_variant_ag
     b = tmp_path / "b.json"
     b.write_text(json.dumps(_result("20261224-000000", {
         "no_sam": ("no_sam", ["--set", "model.use_sam=false"], [(0, 0.71), (900, 0.5), (1500, 0.45)]),
-        "full": ("full", [], [(0, 0.71), (1000, 0.52), (1600, 0.40)])}, extra=ema)))
+        "full": ("full", [], [(0, 0.71), (1000, 0.52), (1600, 0.40)])}, extra=ema, seeds={"full": 1})))
     merged = merge_results([a, b])
     assert list(merged["variants"]) == ["full", "no_sam", "full.2"]
     assert merged["variants"]["full.2"]["repeat"] == 2 and merged["variants"]["full.2"]["source"] == str(b)
+    assert (merged["variants"]["full"]["seed"], merged["variants"]["full.2"]["seed"]) == (0, 1)
     S, pts = at_equal_steps(merged)
     assert S == 1500 and pts["full"]["step"] == 1400 and pts["no_sam"]["step"] == 1500 and pts["full.2"]["step"] == 1000
     s = summary(merged)
@@ -397,23 +408,33 @@ def test_report_compares_variants_of_several_invocations_and_counts_a_variant_ag
     out = capsys.readouterr().out
     assert "step 1500" in out and "over the repeats" in out and str(a) in out and "train.ema_decay=0.995" in out
 
+    c = tmp_path / "c.json"
+    c.write_text(json.dumps(_result("20261224-010000", {"full": ("full", [], [(0, 0.71), (1500, 0.5)])},
+                                    extra=[*ema, "train.seed=2"])))
+    merged = merge_results([a, b, c])
+    assert merged["variants"]["full.3"]["seed"] == 2 and summary(merged)["full"]["seeds"] == [0, 1, 2]
 
-@pytest.mark.parametrize("case", ["other worlds", "other recipe", "same invocation", "damaged", "no points"])
+
+@pytest.mark.parametrize("case", ["other worlds", "other recipe", "same seed", "same invocation", "damaged",
+                                  "no points"])
 def test_report_refuses_results_that_cannot_be_compared_naming_the_file(tmp_path, capsys, case):
     """Exit 2 and a message naming the file and what differs: results on other worlds (a size, or the
     worlds' own trajectories: the motion baselines differ), one name for two recipes (``full`` with and
-    without the weight average is not two runs of one variant), the same invocation given twice (its
-    runs would count as repeats of themselves), a damaged file, an entry without points."""
+    without the weight average is not two runs of one variant), one recipe with one seed twice (the
+    second retraces the first step for step: here the recipe's seed, 0, once recorded and once
+    implied), the same invocation given twice (its runs would count as repeats of themselves), a
+    damaged file, an entry without points."""
     sys.path.insert(0, str(REPO / "jobs"))
     import benchmark_learning
 
     a = tmp_path / "a.json"
-    a.write_text(json.dumps(_result("s1", {"full": ("full", [], [(0, 0.7), (100, 0.5)])})))
+    a.write_text(json.dumps(_result("s1", {"full": ("full", [], [(0, 0.7), (100, 0.5)])}, seeds={"full": 0})))
     b = tmp_path / "b.json"
     other, expect = {
         "other worlds": (_result("s2", {"x": ("x", [], [(0, 0.7)])}, height=128), "config.height is 128"),
         "other recipe": (_result("s2", {"full": ("full", [], [(0, 0.7)])}, extra=["train.ema_decay=0.995"]),
                          "variant 'full' was trained with train.ema_decay=0.995"),
+        "same seed": (_result("s2", {"full": ("full", [], [(0, 0.7), (200, 0.4)])}), "'full' with seed 0 again"),
         "same invocation": (_result("s1", {"x": ("x", [], [(0, 0.7)])}), "the same invocation"),
         "damaged": (None, "not JSON"),
         "no points": ({"config": {}, "variants": {"full": {"variant": "full"}}}, "variants.full has no 'points'"),

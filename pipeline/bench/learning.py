@@ -17,15 +17,19 @@ Variants: ``full``, ``no_stst``, ``no_sam``, ``no_dm``, ``no_curvature``, ``no_d
 
 ``--repeats N`` trains every variant N times, interleaved (``full, depth_only, full, depth_only``):
 the machine's speed drifts over an hour, so running one variant's repeats back to back would give
-it the other hour.  The first run of a variant keeps its name in the JSON, the later ones are
-``NAME.2`` ... ``NAME.N``; each entry names its ``variant`` and ``repeat``, and a summary table
-gives, per variant over its runs, the mean, lowest and highest dense AbsRel at the end and the
+it the other hour.  Repeat r trains with the seed ``train.seed + r - 1`` (the recipe's, 0, or the
+``--set``'s): the trainer reseeds every step from (seed, step), so two runs of one seed follow the
+same trajectory step for step and differ only where the budget stops them, which is not another
+run.  The first run of a variant keeps its name in the JSON, the later ones are ``NAME.2`` ...
+``NAME.N``; each entry names its ``variant``, ``repeat`` and ``seed``, and a summary table gives,
+per variant over its runs, the seeds, the mean, lowest and highest dense AbsRel at the end and the
 mean of the median of the last three evaluations.
 
 ``--report A.json B.json ...`` trains nothing: it prints the tables of results that earlier
 invocations wrote, as one comparison (:func:`merge_results`: the files must hold the same worlds; a
-variant that comes again with the same recipe is another run of it, ``NAME.2``, and the summary
-averages its runs; the same name with another recipe is refused).  What a long comparison needs
+variant that comes again with the same recipe and another seed is another run of it, ``NAME.2``,
+and the summary averages its runs; the same name with another recipe, or the same recipe and
+seed again, is refused).  What a long comparison needs
 when its variants do not fit one sitting: the tables at equal steps read across the invocations.
 
 ``--train-lidar BEAMSxFIRINGS`` renders the training worlds with a LiDAR of that resolution (its own
@@ -33,7 +37,7 @@ shard folder; the validation worlds keep theirs): ``64x2048`` puts returns on ~6
 so the depth loss becomes nearly dense supervision, the ceiling of what the depth network learns in
 the budget when it is told the depth almost everywhere.
 
-JSON: ``{"config": {..., "train_lidar": [beams, firings] or null, "motion_baselines": {"mean"|"zero": {"train_cm", "val_cm"}}}, "variants": {name: {"variant", "repeat", "overrides": [...], "steps": ..., "points": [{"minutes",
+JSON: ``{"config": {..., "train_lidar": [beams, firings] or null, "motion_baselines": {"mean"|"zero": {"train_cm", "val_cm"}}}, "variants": {name: {"variant", "repeat", "seed", "overrides": [...], "steps": ..., "points": [{"minutes",
 "step", "abs_rel", "a1" (LiDAR), "dense_abs_rel", "dense_a1" (exact dense depth), "trans_cm",
 "rot_deg" (validation pairs), "spread_cm", "true_spread_cm" (how much the predicted / true
 translations vary over the validation pairs: 0 for a net that predicts one motion for all),
@@ -250,7 +254,7 @@ def table(result: dict) -> str:
 
 
 def summary(result: dict) -> dict[str, dict]:
-    """Per variant over its runs (``--repeats``): {name: {"runs", "steps" (mean), "dense_end" (mean),
+    """Per variant over its runs (``--repeats``): {name: {"runs", "seeds", "steps" (mean), "dense_end" (mean),
     "dense_end_min", "dense_end_max", "dense_last3" (mean of each run's median of its last three
     evaluations)}}; runs without a dense evaluation after step 0 are left out."""
     import numpy as np
@@ -260,19 +264,21 @@ def summary(result: dict) -> dict[str, dict]:
         dense = [p["dense_abs_rel"] for p in v["points"] if p["step"] > 0 and p.get("dense_abs_rel") is not None]
         if dense:
             groups.setdefault(v.get("variant", key), []).append(
-                {"steps": v["points"][-1]["step"], "end": dense[-1], "last3": float(np.median(dense[-3:]))})
-    return {name: {"runs": len(g), "steps": float(np.mean([r["steps"] for r in g])),
+                {"seed": v.get("seed"), "steps": v["points"][-1]["step"], "end": dense[-1],
+                 "last3": float(np.median(dense[-3:]))})
+    return {name: {"runs": len(g), "seeds": [r["seed"] for r in g], "steps": float(np.mean([r["steps"] for r in g])),
                    "dense_end": float(np.mean([r["end"] for r in g])),
                    "dense_end_min": min(r["end"] for r in g), "dense_end_max": max(r["end"] for r in g),
                    "dense_last3": float(np.mean([r["last3"] for r in g]))} for name, g in groups.items()}
 
 
 def table_summary(result: dict) -> str:
-    head = (f"{'variant':<16} {'runs':>4} {'mean steps':>10} {'dense AbsRel at the end: mean':>30} "
+    head = (f"{'variant':<16} {'runs':>4} {'seeds':>8} {'mean steps':>10} {'dense AbsRel at the end: mean':>30} "
             f"{'lowest':>7} {'highest':>7} {'mean of last-3 medians':>23}")
     lines = ["over the repeats (each variant's runs):", head, "-" * len(head)]
     for name, g in summary(result).items():
-        lines.append(f"{name:<16} {g['runs']:>4d} {g['steps']:>10.0f} {g['dense_end']:>30.3f} "
+        seeds = ",".join("?" if x is None else str(x) for x in g["seeds"])
+        lines.append(f"{name:<16} {g['runs']:>4d} {seeds:>8} {g['steps']:>10.0f} {g['dense_end']:>30.3f} "
                      f"{g['dense_end_min']:>7.3f} {g['dense_end_max']:>7.3f} {g['dense_last3']:>23.3f}")
     return "\n".join(lines)
 
@@ -352,11 +358,15 @@ def merge_results(paths: list[Path]) -> dict:
     different invocations (different hours or sessions: read them at equal steps).
 
     Every file must hold the same worlds (``SAME_WORLDS`` of its ``config``).  A variant that comes
-    again with the same recipe (its ``overrides`` and the invocation's ``--set`` extras) is another run
-    of it and becomes ``NAME.2`` ..., as ``--repeats`` names them, so the summary averages the runs;
-    the same name with another recipe is refused.  The merged ``config`` is the first file's, with
-    ``sources``: [{"path", "started", "minutes", "extra", "variants": [keys]}]; each merged variant
-    records its ``source`` and ``extra``.  Raises :class:`ReportError`."""
+    again with the same recipe (its ``overrides`` and the invocation's ``--set`` extras, the seed left
+    out) and another seed is another run of it and becomes ``NAME.2`` ..., as ``--repeats`` names
+    them, so the summary averages the runs; the same name with another recipe is refused, and so is
+    the same recipe with the same seed (the trainer reseeds every step from the seed, so that run
+    follows the first one's trajectory step for step: the same run stopped elsewhere, which would
+    count as a second).  An entry's seed is its ``seed``, else (files written before it was recorded)
+    the last ``train.seed=`` of its tokens, else the recipe's.  The merged ``config`` is the first
+    file's, with ``sources``: [{"path", "started", "minutes", "extra", "variants": [keys]}]; each
+    merged variant records its ``source``, ``extra`` and ``seed``.  Raises :class:`ReportError`."""
     merged: dict | None = None
     recipes: dict[str, tuple] = {}  # variant name -> (recipe, the file it came from)
     for path in map(Path, paths):
@@ -388,22 +398,55 @@ def merge_results(paths: list[Path]) -> dict:
         keys = []
         for key, v in r["variants"].items():
             name = v.get("variant", key)
-            recipe = (tuple(v.get("overrides") or []), tuple(extra))
+            over = list(v.get("overrides") or [])
+            try:
+                seed = int(v["seed"]) if v.get("seed") is not None else _seed_of([*over, *extra])
+            except (TypeError, ValueError):
+                raise ReportError(f"{path}: variants.{key}: its seed is not an integer") from None
+            recipe = (tuple(_without_seed(over)), tuple(_without_seed(extra)))
             if name in recipes and recipes[name][0] != recipe:
                 raise ReportError(f"{path}: variant {name!r} was trained with {_recipe_text(recipe)} but in "
                                   f"{recipes[name][1]} with {_recipe_text(recipes[name][0])}: another recipe "
                                   f"under the same name")
             recipes.setdefault(name, (recipe, path))
+            twin = next((w for w in merged["variants"].values() if w["variant"] == name and w["seed"] == seed), None)
+            if twin is not None:
+                raise ReportError(f"{path}: variant {name!r} with seed {seed} again, as in {twin['source']}: the "
+                                  f"trainer reseeds every step from the seed, so it follows that run step for step "
+                                  f"(the same run stopped at another step, not another run); train it again with "
+                                  f"another seed (--set train.seed=N, or --repeats)")
             repeat = 1 + sum(1 for w in merged["variants"].values() if w["variant"] == name)
             new_key = name if repeat == 1 else f"{name}.{repeat}"
-            merged["variants"][new_key] = {**v, "variant": name, "repeat": repeat, "source": str(path),
-                                           "extra": extra}
+            merged["variants"][new_key] = {**v, "variant": name, "repeat": repeat, "seed": seed,
+                                           "source": str(path), "extra": extra}
             keys.append(new_key)
         merged["config"]["sources"].append({"path": str(path), "started": cfg.get("started"),
                                             "minutes": cfg.get("minutes"), "extra": extra, "variants": keys})
     if merged is None:
         raise ReportError("no result files given")
     return merged
+
+
+def _without_seed(tokens: list[str]) -> list[str]:
+    """Override tokens (``["--set", "k=v", ...]`` or ``["k=v", ...]``) without the ``train.seed=`` ones."""
+    out: list[str] = []
+    for tok in tokens:
+        if tok.startswith("train.seed="):
+            if out and out[-1] == "--set":
+                out.pop()
+            continue
+        out.append(tok)
+    return out
+
+
+def _seed_of(tokens: list[str]) -> int:
+    """The training seed these override tokens give the recipe: the last ``train.seed=``, else the recipe's."""
+    for tok in reversed(tokens):
+        if tok.startswith("train.seed="):
+            return int(tok.partition("=")[2])
+    from pipeline.train.config import load_config
+
+    return load_config(RECIPE).train.seed
 
 
 def _recipe_text(recipe: tuple) -> str:
@@ -448,7 +491,8 @@ def parser(doc: str = __doc__) -> argparse.ArgumentParser:
                         "~64 %% of a 64x96 image, so the depth loss is nearly dense supervision (what the depth "
                         "network can reach in the budget when told the depth almost everywhere)")
     p.add_argument("--repeats", type=int, default=1,
-                   help="train every variant this many times, interleaved (full, depth_only, full, ...)")
+                   help="train every variant this many times, interleaved (full, depth_only, full, ...), repeat r "
+                        "with the seed train.seed + r - 1 (one seed retraces its run step for step)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training (the machine's cores)")
     p.add_argument("--shards-dir", default=str(REPO_ROOT / "bench" / "learning-shards"))
     p.add_argument("--runs-dir", default=str(REPO_ROOT / "bench" / "learning-runs"))
@@ -546,12 +590,15 @@ def main(argv: list[str] | None = None) -> int:
                   "--set", "train.progress_bar=false", *over, *extra]
         try:
             cfg = load_config(RECIPE, tokens)
+            if repeat > 1:  # another seed: the same one would retrace the first run step for step
+                cfg = load_config(RECIPE, [*tokens, "--set", f"train.seed={cfg.train.seed + repeat - 1}"])
         except ConfigError as e:
             print(f"benchmark_learning: variant {name}: config error: {e}", file=sys.stderr)
             return 2
-        print(f"\n=== variant {key}: {' '.join(over) or '(the recipe as shipped)'}", flush=True)
+        print(f"\n=== variant {key}: {' '.join(over) or '(the recipe as shipped)'}, seed {cfg.train.seed}", flush=True)
         res = run(cfg)
-        result["variants"][key] = {"variant": name, "repeat": repeat, "overrides": over, "steps": res.step,
+        result["variants"][key] = {"variant": name, "repeat": repeat, "seed": cfg.train.seed, "overrides": over,
+                                   "steps": res.step,
                                    "run_dir": str(res.run_dir), "points": read_points(Path(res.run_dir))}
         if res.signal is not None:
             # The operator's SIGTERM stopped this variant's training (checkpoint saved): it stops the
@@ -563,7 +610,7 @@ def main(argv: list[str] | None = None) -> int:
         os.replace(tmp, json_path)
         plot(result, plot_path)
         if res.signal is not None:
-            print("\n" + table(result) + "\n\n" + table_equal_steps(result))
+            print("\n" + report(result))
             print(f"\nbenchmark_learning: signal {res.signal} during variant {key}: stopped, the variants "
                   f"after it not run; wrote {json_path}", file=sys.stderr)
             return 128 + int(res.signal)
