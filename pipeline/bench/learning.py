@@ -409,13 +409,14 @@ def merge_results(paths: list[Path]) -> dict:
                                   f"{recipes[name][1]} with {_recipe_text(recipes[name][0])}: another recipe "
                                   f"under the same name")
             recipes.setdefault(name, (recipe, path))
-            twin = next((w for w in merged["variants"].values() if w["variant"] == name and w["seed"] == seed), None)
+            runs = [w for w in merged["variants"].values() if w["variant"] == name]
+            twin = next((w for w in runs if w["seed"] == seed), None)
             if twin is not None:
                 raise ReportError(f"{path}: variant {name!r} with seed {seed} again, as in {twin['source']}: the "
                                   f"trainer reseeds every step from the seed, so it follows that run step for step "
                                   f"(the same run stopped at another step, not another run); train it again with "
                                   f"another seed (--set train.seed=N, or --repeats)")
-            repeat = 1 + sum(1 for w in merged["variants"].values() if w["variant"] == name)
+            repeat = 1 + len(runs)
             new_key = name if repeat == 1 else f"{name}.{repeat}"
             merged["variants"][new_key] = {**v, "variant": name, "repeat": repeat, "seed": seed,
                                            "source": str(path), "extra": extra}
