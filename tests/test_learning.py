@@ -382,10 +382,11 @@ def test_report_compares_variants_of_several_invocations_and_counts_a_variant_ag
     of their ends is the closed form 0.35); a third file written before seeds were recorded, whose
     seed is in its --set (``train.seed=2``), is a third run (the seed is not part of the recipe).
     Bugs it catches: a file's variants replacing the other's (one run of ``full``), the equal-steps
-    row taken per file, not over the merged set, the seed's --set counted as another recipe."""
+    row taken per file, not over the merged set, the seed's --set counted as another recipe, the
+    untrained row taken from the first variant alone (each seed initialises another network)."""
     sys.path.insert(0, str(REPO / "jobs"))
     import benchmark_learning
-    from pipeline.bench.learning import at_equal_steps, merge_results, summary
+    from pipeline.bench.learning import at_equal_steps, merge_results, summary, table
 
     ema = ["schedule.warmup_epochs=0.03125", "train.ema_decay=0.995"]
     a = tmp_path / "a.json"
@@ -394,7 +395,7 @@ def test_report_compares_variants_of_several_invocations_and_counts_a_variant_ag
     b = tmp_path / "b.json"
     b.write_text(json.dumps(_result("20261224-000000", {
         "no_sam": ("no_sam", ["--set", "model.use_sam=false"], [(0, 0.71), (900, 0.5), (1500, 0.45)]),
-        "full": ("full", [], [(0, 0.71), (1000, 0.52), (1600, 0.40)])}, extra=ema, seeds={"full": 1})))
+        "full": ("full", [], [(0, 3.42), (1000, 0.52), (1600, 0.40)])}, extra=ema, seeds={"full": 1})))
     merged = merge_results([a, b])
     assert list(merged["variants"]) == ["full", "no_sam", "full.2"]
     assert merged["variants"]["full.2"]["repeat"] == 2 and merged["variants"]["full.2"]["source"] == str(b)
@@ -403,6 +404,11 @@ def test_report_compares_variants_of_several_invocations_and_counts_a_variant_ag
     assert S == 1500 and pts["full"]["step"] == 1400 and pts["no_sam"]["step"] == 1500 and pts["full.2"]["step"] == 1000
     s = summary(merged)
     assert s["full"]["runs"] == 2 and s["full"]["dense_end"] == pytest.approx(0.35)
+    # the untrained network is the seed's: one row per seed (seed 1's initialisation scores 3.42 here)
+    rows = {line.split()[1]: line.split()[3] for line in table(merged).splitlines() if line.startswith("untrained")}
+    assert rows == {"s0": "0.710", "s1": "3.420"}
+    one = [line for line in table(json.loads(a.read_text())).splitlines() if line.startswith("untrained")]
+    assert len(one) == 1 and one[0].split()[:3] == ["untrained", "0", "0.710"]
 
     assert benchmark_learning.main(["--report", str(a), str(b)]) == 0
     out = capsys.readouterr().out

@@ -228,21 +228,25 @@ def table(result: dict) -> str:
         if b:
             lines.append(f"{label:<16} {'':>6} {'':>12} {'':>12} {'':>12} {'':>12} {b['val_cm']:>8.1f} "
                          f"{0.0:>8.1f} {b['train_cm']:>10.1f}")
-    first = True
+    # the untrained network depends on the seed (its initialisation): one row per seed, from the first
+    # variant trained with it, labelled with the seed where the runs have more than one
+    seeds = {v.get("seed") for v in result["variants"].values()}
+    shown: set = set()
     for name, v in result["variants"].items():
         pts = v["points"]
         if not pts:
             lines.append(f"{name:<16} (no evaluation)")
             continue
-        if first and pts[0]["step"] == 0:
+        if v.get("seed") not in shown and pts[0]["step"] == 0:
             p0 = pts[0]
-            if p0.get("true_spread_cm") is not None:
+            if not shown and p0.get("true_spread_cm") is not None:
                 lines.append(f"{'true motion':<16} {'':>6} {'':>12} {'':>12} {'':>12} {'':>12} {0.0:>8.1f} "
                              f"{p0['true_spread_cm']:>8.1f}")
-            lines.append(f"{'untrained':<16} {0:>6d} {_f(p0['dense_abs_rel'], '12.3f')} {_f(p0['dense_a1'], '12.3f')} "
+            label = f"untrained s{v.get('seed')}" if len(seeds) > 1 else "untrained"
+            lines.append(f"{label:<16} {0:>6d} {_f(p0['dense_abs_rel'], '12.3f')} {_f(p0['dense_a1'], '12.3f')} "
                          f"{p0['abs_rel']:>12.3f} {p0['a1']:>12.3f} {p0['trans_cm']:>8.1f} "
                          f"{_f(p0.get('spread_cm'), '8.1f')} {'':>10} {p0['rot_deg']:>7.3f}")
-            first = False
+            shown.add(v.get("seed"))
         last = pts[-1]
         dense = [p["dense_abs_rel"] for p in pts if p.get("dense_abs_rel") is not None]
         lines.append(f"{name:<16} {last['step']:>6d} {_f(last['dense_abs_rel'], '12.3f')} {_f(last['dense_a1'], '12.3f')} "
