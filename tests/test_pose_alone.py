@@ -88,6 +88,7 @@ def test_the_pose_net_alone_beats_the_mean_motion_on_the_training_pairs(pose_run
 # batch 2, lr 5e-4, 300 steps, evaluated every 50.  See the test's docstring for the measurement.
 HELD_OUT = dict(train_scenes=32, train_frames=16, val_scenes=4, val_frames=8, steps=300, eval_every=50)
 HELD_OUT_LATE_FROM, HELD_OUT_FACTOR = 200, 1.0
+HELD_OUT_SPREAD = 0.1  # of the truth's spread (73.4 cm): measured 0.33x; the collapsed forms <= 0.04x
 
 
 @pytest.mark.slow
@@ -97,13 +98,16 @@ def test_the_pose_net_with_cost_volumes_beats_the_mean_motion_on_held_out_worlds
     it must do better there: the mean validation error over steps 200-300 below that predictor's
     (the training pairs' mean translation, from the trajectories in numpy, scored on the validation
     pairs).  Catches the cost volumes not reaching the head, their profiles left unstandardised (the
-    output then barely varies: measured 2 cm of spread against the truth's 75), a camera's profile
+    output then barely varies: measured 2 cm of spread against the truth's 73), a net collapsed to one
+    motion for every pair (the paper's form: spread < 0.1 cm), a camera's profile
     read through another camera's map, or the running statistics frozen at their start.
     Measured (2 threads, 3.5-6 min): validation 103.3 (no motion) -> 49.3 / 40.6 / 36.5 / 37.9 / 33.4 / 32.5 cm
     at steps 50 ... 300 against the mean predictor's 42.4: steps 200-300 average 34.6, 0.82x
     (2026-12-20); the same code on 2026-12-21, twice: 50.6 / 39.1 / 54.8 / 44.5 / 37.3 / 34.5, 0.92x (the
     trajectory repeats on one machine, not from machine to machine, so the bound is the predictor itself,
-    not 0.9x of it).  Failing forms: the paper's form in the same run scored 66.1 / 42.7 / 42.1 over
+    not 0.9x of it); on 2026-12-24: 48.6 / 45.3 / 40.1 / 45.7 / 40.4 / 39.1, 0.98x, with the spread of
+    its predictions 16.9 / 17.0 / 30.4 / 25.8 / 20.3 / 26.7 cm against the truth's 73.4 (steps 200-300:
+    24.3, 0.33x of it; the bound is 0.1x).  Failing forms: the paper's form in the same run scored 66.1 / 42.7 / 42.1 over
     steps 200-300 (1.19x); the profiles left unstandardised (flow_norm bypassed) 67.2 / 50.9 / 50.4
     (1.33x)."""
     train_t = _true_translations(SyntheticWorld(32, 16, 64, 96, seed=0, split="train"))
@@ -119,5 +123,11 @@ def test_the_pose_net_with_cost_volumes_beats_the_mean_motion_on_held_out_worlds
     finally:
         torch.set_num_threads(threads)
     assert result["baselines"]["mean"]["val"][0] == pytest.approx(mean_cm, rel=1e-3)
+    # it must tell the pairs apart: one well-chosen motion for every pair can score below the training
+    # mean (the best constant on these pairs, their geometric median, scores 42.0 against its 42.4),
+    # never a spread of its predictions (the RMS distance from their mean, against the truth's in numpy)
+    true_spread_cm = 100 * float(np.sqrt(((val_t - val_t.mean(0)) ** 2).sum(1).mean()))
+    spread = [p["val_spread_cm"] for p in result["points"] if p["step"] >= HELD_OUT_LATE_FROM]
+    assert np.mean(spread) > HELD_OUT_SPREAD * true_spread_cm, ([round(p["val_spread_cm"], 1) for p in result["points"]], true_spread_cm)
     late = [p["val_trans_cm"] for p in result["points"] if p["step"] >= HELD_OUT_LATE_FROM]
     assert np.mean(late) < HELD_OUT_FACTOR * mean_cm, ([round(p["val_trans_cm"], 1) for p in result["points"]], mean_cm)
