@@ -229,7 +229,8 @@ def table(result: dict) -> str:
             lines.append(f"{label:<16} {'':>6} {'':>12} {'':>12} {'':>12} {'':>12} {b['val_cm']:>8.1f} "
                          f"{0.0:>8.1f} {b['train_cm']:>10.1f}")
     # the untrained network depends on the seed (its initialisation): one row per seed, from the first
-    # variant trained with it, labelled with the seed where the runs have more than one
+    # variant trained with it, labelled with the seed where the runs have more than one (a switched-off
+    # module changes it too: the docs give those variants' step 0)
     seeds = {v.get("seed") for v in result["variants"].values()}
     shown: set = set()
     for name, v in result["variants"].items():
