@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import math
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 
 import torch
 import torch.nn as nn
 
-from ..geometry import camera_motion_from_ego, pose_vec_to_mat
+from ..direct_alignment import align_ego_motion
+from ..geometry import camera_motion_from_ego, matrix_to_axis_angle, pose_vec_to_mat
 from .adapter import SemanticAdapter
 from .depth_decoder import NUM_SCALES, DepthDecoder, disp_to_depth
 from .pose import POSE_INPUTS, PoseNet
@@ -143,6 +144,24 @@ class ModelConfig:
     level, H/2 ... H/32; 2: H/2 and H/4).  At 64x96 the coarse grids (4x6, 2x3) hold few cells within
     r of each other, and a linear read of their profiles added error to the fine levels' (measured,
     docs/benchmarks.md)."""
+    pose_refine: str = "none"
+    """'none' (the paper's): the motion is the pose net's.  'direct': an OPTION THAT CHANGES THE
+    METHOD: the motion is refined by direct alignment (``semismd.direct_alignment``: Gauss-Newton on
+    the grey-level reprojection error of every camera at once, through the predicted target depth,
+    coarse to fine), started from the pose net's motion and from ``pose_refine_starts``; the best per
+    pair by its photometric residual.  No gradient flows through the alignment: the pose net gets the
+    loss's gradient as if it had predicted the aligned motion (straight through), the depth gets it
+    through the warp as before.  Measured: with the exact depth it recovers the synthetic motion to
+    ~1 cm/frame where every pose net of the paper's form predicts one motion for every pair."""
+    pose_refine_levels: int = 4
+    """Pyramid levels of the alignment (4: 1/8, 1/4, 1/2, 1 of the image)."""
+    pose_refine_iters: int = 5
+    """Gauss-Newton steps per pyramid level."""
+    pose_refine_starts: list = field(default_factory=lambda: [0.0, 1.0, -1.0])
+    """Extra starting motions of the alignment, besides the pose net's: straight along the ego's x
+    axis (forward), metres per frame.  Measured (exact depth, 32 held-out pairs): from no motion alone
+    4 of 32 pairs moving 1-1.5 m ended in a wrong minimum (25 cm mean error); from 0, +1 and -1 m, none
+    (1.4 cm)."""
 
     def __post_init__(self):
         def bad(name, why):
@@ -200,6 +219,16 @@ class ModelConfig:
         v = self.pose_correlation_levels
         if not isinstance(v, int) or isinstance(v, bool) or not 1 <= v <= self.num_layers:
             bad("pose_correlation_levels", f"must be an integer in [1, {self.num_layers}] (the finest levels compared)")
+        if self.pose_refine not in ("none", "direct"):
+            bad("pose_refine", "must be 'none' or 'direct'")
+        for name in ("pose_refine_levels", "pose_refine_iters"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                bad(name, "must be a positive integer")
+        v = self.pose_refine_starts
+        if not isinstance(v, (list, tuple)) or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                       and math.isfinite(x) for x in v):
+            bad("pose_refine_starts", "must be a list of finite numbers (metres forward per frame)")
         if self.init_depth is not None and not (self.min_depth < self.init_depth < self.max_depth):
             bad("init_depth", f"must lie strictly between min_depth and max_depth, got {self.init_depth}")
 
@@ -289,6 +318,29 @@ class SemiSMD(nn.Module):
         if lo < -1e-3 or hi > 1 + 1e-3:
             raise ValueError(f"SemiSMD: images must be RGB in [0,1], got values in [{lo.item():.3g}, {hi.item():.3g}]")
 
+    def _refine_pose(self, axisangle: torch.Tensor, translation: torch.Tensor, images: torch.Tensor,
+                     depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``pose_refine='direct'``: the pose net's (axisangle, translation) [B,3] -> the aligned motion's,
+        each component clamped to the pose bounds, with the pose net's gradient (straight through).
+        depth: the predicted [B,G,N,1,H,W] metres (frame 0, the target's, is used, without gradient).
+        A pair whose alignment fails (not finite) keeps the pose net's motion."""
+        cfg = self.cfg
+        B = axisangle.shape[0]
+        T_net = pose_vec_to_mat(axisangle.detach().double(), translation.detach().double())
+        starts = [T_net]
+        for x in cfg.pose_refine_starts:
+            T0 = torch.eye(4, dtype=torch.float64, device=images.device).repeat(B, 1, 1)
+            T0[:, 0, 3] = float(x)
+            starts.append(T0)
+        T, _ = align_ego_motion(images[:, 0], images[:, 1], depth[:, 0, :, 0].detach(), K[:, 0], K[:, 1], E,
+                                starts, levels=cfg.pose_refine_levels, iters=cfg.pose_refine_iters)
+        aa = matrix_to_axis_angle(T[:, :3, :3]).clamp(-cfg.pose_max_rotation, cfg.pose_max_rotation)
+        t = T[:, :3, 3].clamp(-cfg.pose_max_translation, cfg.pose_max_translation)
+        ok = (torch.isfinite(aa).all(-1) & torch.isfinite(t).all(-1))[:, None]
+        aa = torch.where(ok, aa.float(), axisangle.detach())
+        t = torch.where(ok, t.float(), translation.detach())
+        return aa + (axisangle - axisangle.detach()), t + (translation - translation.detach())
+
     def forward(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, with_pose: bool = True) -> dict:
         """images [B,G,N,3,H,W] in [0,1], K [B,G,N,3,3], E [B,N,4,4] (T_ego_cam) -> dict:
 
@@ -333,6 +385,8 @@ class SemiSMD(nn.Module):
                                            images=images if cfg.pose_input == "pixels" else None)
         with torch.autocast(device_type=images.device.type, enabled=False):
             axisangle, translation = axisangle.float(), translation.float()
+            if cfg.pose_refine == "direct":
+                axisangle, translation = self._refine_pose(axisangle, translation, images, depth_out[0], K, E)
             T_src_tgt = pose_vec_to_mat(axisangle, translation)
             T_cam = camera_motion_from_ego(T_src_tgt, E.float())
         return {"disp": disp_out, "depth": depth_out, "axisangle": axisangle, "translation": translation,

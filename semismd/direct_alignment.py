@@ -1,0 +1,191 @@
+"""Direct alignment of the rig's ego motion: Gauss-Newton on the photometric error of every camera.
+
+Given the target frame's depth, the ego motion ``T_src_tgt`` that best explains the source frames
+is found by minimising, over the six numbers of ONE ego motion, the robust (Huber) grey-level
+difference between each target pixel and the source image at its reprojection, summed over all
+cameras (each camera's motion is ``P_n = E_n^-1 · T_src_tgt · E_n``, paper §III-C) — the classic
+direct visual odometry (LSD-SLAM, DSO; BA-Net and DeepV2D unroll the same step inside a network),
+here for a rig.  Coarse to fine (``levels`` image pyramids, 1/8 … 1 at the default 4), ``iters``
+damped Gauss-Newton steps per level, from each of several starting motions; the result with the
+lowest full-resolution photometric residual wins, per pair.
+
+Used by ``ModelConfig.pose_refine='direct'`` (an OPTION THAT CHANGES THE METHOD): the pose net's
+motion is one of the starts and the model's motion is the aligned one.  Why: every pose net of the
+paper's form collapsed to one motion for every pair (docs/benchmarks.md), while this alignment,
+given the exact depth, recovers the synthetic world's motion to ~1 cm per frame against the 46 cm of
+always predicting the mean (and scales with the depth: a depth 1.3x too far gives a translation
+1.3x too long, which is what makes the depth's metric scale — from the LiDAR loss — the motion's).
+
+Everything here runs without gradient and in float64 (6x6 normal equations of thousands of rows).
+
+Conventions: ``T_src_tgt`` maps points in the target ego frame to the source ego frame; E = T_ego_cam;
+images [B,N,3,H,W] RGB in [0,1]; depth [B,N,H,W] metres; K [B,N,3,3] pixels (pixel centres at
+integer coordinates, as ``semismd.geometry``).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+
+from .geometry import axis_angle_to_matrix, backproject, invert_se3, skew
+
+__all__ = ["align_ego_motion", "ego_to_camera_jacobian", "photometric_residual"]
+
+_DT = torch.float64
+
+
+def ego_to_camera_jacobian(E: torch.Tensor) -> torch.Tensor:
+    """E [..., 4, 4] = T_ego_cam -> J [..., 6, 6] with ``(w_c, t_c) = J (w, t)`` to first order:
+    a small ego motion ``(w, t)`` (rotation vector, translation; ego frame) moves camera n by
+    ``w_c = R^T w``, ``t_c = R^T (t + w x p)`` (R, p the camera's rotation and position in the ego)."""
+    R, p = E[..., :3, :3], E[..., :3, 3]
+    Rt = R.transpose(-1, -2)
+    J = torch.zeros(*E.shape[:-2], 6, 6, dtype=E.dtype, device=E.device)
+    J[..., :3, :3] = Rt
+    J[..., 3:, :3] = -Rt @ skew(p)
+    J[..., 3:, 3:] = Rt
+    return J
+
+
+def _gray(img: torch.Tensor) -> torch.Tensor:
+    """[M,3,H,W] -> [M,1,H,W] luma (ITU-R 601)."""
+    return 0.299 * img[:, 0:1] + 0.587 * img[:, 1:2] + 0.114 * img[:, 2:3]
+
+
+def _gradients(g: torch.Tensor) -> torch.Tensor:
+    """[M,1,h,w] -> [M,2,h,w]: central differences along u (columns) and v (rows), per pixel."""
+    gx = F.pad(g[..., :, 2:] - g[..., :, :-2], (1, 1, 0, 0), mode="replicate") * 0.5
+    gy = F.pad(g[..., 2:, :] - g[..., :-2, :], (0, 0, 1, 1), mode="replicate") * 0.5
+    return torch.cat([gx, gy], 1)
+
+
+def _scaled_K(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
+    """Intrinsics of an image resized by (sx, sy) (area resampling: pixel centres at (u + 0.5) s - 0.5)."""
+    Ks = K.clone()
+    Ks[:, 0, 0] *= sx
+    Ks[:, 1, 1] *= sy
+    Ks[:, 0, 2] = (K[:, 0, 2] + 0.5) * sx - 0.5
+    Ks[:, 1, 2] = (K[:, 1, 2] + 0.5) * sy - 0.5
+    return Ks
+
+
+def _reproject(P: torch.Tensor, T_cam: torch.Tensor, K_src: torch.Tensor):
+    """Target-camera points P [M,3,n] through T_cam [M,4,4] into the source camera: (points [M,3,n],
+    u [M,n], v [M,n])."""
+    Ps = T_cam[:, :3, :3] @ P + T_cam[:, :3, 3:]
+    Z = Ps[:, 2].clamp_min(1e-3)
+    u = K_src[:, 0, 0, None] * Ps[:, 0] / Z + K_src[:, 0, 2, None]
+    v = K_src[:, 1, 1, None] * Ps[:, 1] / Z + K_src[:, 1, 2, None]
+    return Ps, u, v
+
+
+def _sample(img: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """img [M,C,h,w] at pixel coords u, v [M,n] (bilinear) -> ([M,C,n], inside [M,n] bool)."""
+    h, w = img.shape[-2:]
+    grid = torch.stack([2 * u / (w - 1) - 1, 2 * v / (h - 1) - 1], -1)[:, None]
+    out = F.grid_sample(img, grid, align_corners=True, padding_mode="border")[:, :, 0]
+    return out, (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+
+
+def photometric_residual(target: torch.Tensor, source: torch.Tensor, depth: torch.Tensor, K_tgt: torch.Tensor,
+                         K_src: torch.Tensor, E: torch.Tensor, T_src_tgt: torch.Tensor) -> torch.Tensor:
+    """[B]: the mean absolute grey-level difference between the target pixels and the source at
+    their reprojection under ``T_src_tgt`` [B,4,4], over the pixels that land inside the source and
+    in front of it, averaged over the cameras."""
+    B, N, _, H, W = target.shape
+    with torch.no_grad():
+        Einv = invert_se3(E.to(_DT))
+        T_cam = (Einv @ T_src_tgt.to(_DT)[:, None] @ E.to(_DT)).reshape(B * N, 4, 4)
+        P = backproject(depth.reshape(B * N, 1, H, W).to(_DT), K_tgt.reshape(B * N, 3, 3).to(_DT))
+        Ps, u, v = _reproject(P, T_cam, K_src.reshape(B * N, 3, 3).to(_DT))
+        s, inside = _sample(_gray(source.reshape(B * N, 3, H, W).to(_DT)), u, v)
+        ok = (inside & (Ps[:, 2] > 1e-3)).to(_DT)
+        r = (s[:, 0] - _gray(target.reshape(B * N, 3, H, W).to(_DT)).reshape(B * N, -1)).abs()
+        return ((r * ok).sum(-1) / ok.sum(-1).clamp_min(1)).reshape(B, N).mean(1)
+
+
+def _align_from(gray_t, gray_s, depth, K_tgt, K_src, E, T0, levels: int, iters: int, huber: float) -> torch.Tensor:
+    """One coarse-to-fine Gauss-Newton run from T0 [B,4,4]; inputs already flattened [B·N, ...]."""
+    BN, _, H, W = gray_t.shape
+    B = T0.shape[0]
+    N = BN // B
+    J_ego = ego_to_camera_jacobian(E)  # [B,N,6,6]
+    Einv = invert_se3(E)
+    eye6 = torch.eye(6, dtype=_DT, device=T0.device)
+    T = T0
+    for level in reversed(range(levels)):
+        s = 2 ** level
+        h, w = max(H // s, 2), max(W // s, 2)
+        gt = F.interpolate(gray_t, size=(h, w), mode="area") if s > 1 else gray_t
+        gs = F.interpolate(gray_s, size=(h, w), mode="area") if s > 1 else gray_s
+        d = F.interpolate(depth, size=(h, w), mode="area") if s > 1 else depth
+        Kt, Ks = _scaled_K(K_tgt, w / W, h / H), _scaled_K(K_src, w / W, h / H)
+        src = torch.cat([gs, _gradients(gs)], 1)  # grey level and its gradient, sampled together
+        P = backproject(d, Kt)  # [BN,3,hw]
+        gt = gt.reshape(BN, -1)
+        for _ in range(iters):
+            T_cam = (Einv @ T[:, None] @ E).reshape(BN, 4, 4)
+            Ps, u, v = _reproject(P, T_cam, Ks)
+            samp, inside = _sample(src, u, v)
+            ok = inside & (Ps[:, 2] > 1e-3)
+            r = samp[:, 0] - gt  # [BN,n]
+            X, Y, Z = Ps[:, 0], Ps[:, 1], Ps[:, 2].clamp_min(1e-3)
+            fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]
+            gx, gy = samp[:, 1], samp[:, 2]
+            # dI/dP through the projection, then dP/d(w_c, t_c) = [-[P]x, I]: dI.(w x P) = w.(P x dI)
+            dI = torch.stack([gx * fx / Z, gy * fy / Z, -(gx * fx * X + gy * fy * Y) / (Z * Z)], -1)  # [BN,n,3]
+            Jc = torch.cat([torch.cross(Ps.transpose(1, 2), dI, dim=-1), dI], -1)  # [BN,n,6]
+            Jr = Jc.reshape(B, N, -1, 6) @ J_ego  # [B,N,n,6]: d r / d (w, t) of the ego
+            a = r.abs()
+            wgt = ok.to(_DT) * torch.where(a < huber, torch.ones_like(a), huber / a.clamp_min(1e-12))
+            wgt, rr = wgt.reshape(B, N, -1), r.reshape(B, N, -1)
+            A = (Jr.transpose(-1, -2) @ (wgt[..., None] * Jr)).sum(1)  # [B,6,6]
+            g = (Jr.transpose(-1, -2) @ (wgt * rr)[..., None]).sum(1)[..., 0]  # [B,6]
+            n = wgt.sum((1, 2)).clamp_min(1.0)
+            A, g = A / n[:, None, None], g / n[:, None]
+            damp = 1e-3 * torch.diagonal(A, dim1=-2, dim2=-1).mean(-1) + 1e-9
+            delta = -torch.linalg.solve(A + damp[:, None, None] * eye6, g)
+            step = torch.eye(4, dtype=_DT, device=T.device).repeat(B, 1, 1)
+            step[:, :3, :3] = axis_angle_to_matrix(delta[:, :3])
+            step[:, :3, 3] = delta[:, 3:]
+            T = step @ T  # delta acts in the source ego frame: T_cam' = E^-1 exp(delta) T_src_tgt E
+    return T
+
+
+def align_ego_motion(target: torch.Tensor, source: torch.Tensor, depth: torch.Tensor, K_tgt: torch.Tensor,
+                     K_src: torch.Tensor, E: torch.Tensor, starts: Sequence[torch.Tensor], levels: int = 4,
+                     iters: int = 5, huber: float = 0.05) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ego motion T_src_tgt [B,4,4] (float64) that aligns the source frames to the target's.
+
+    target, source [B,N,3,H,W] RGB in [0,1]; depth [B,N,H,W] the target's, metres (sky: any large
+    value); K_tgt, K_src [B,N,3,3]; E [B,N,4,4] = T_ego_cam; starts: motions [B,4,4] to start from
+    (at least one).  ``levels`` pyramid levels (1/2^(levels-1) ... 1 of the size), ``iters`` Gauss-
+    Newton steps each; ``huber`` the robust threshold in grey levels (0..1).
+
+    Returns (T_src_tgt [B,4,4] float64, its photometric residual [B]): per pair the start whose
+    alignment has the lowest ``photometric_residual``.
+    """
+    if not starts:
+        raise ValueError("align_ego_motion: give at least one start")
+    if levels < 1 or iters < 1:
+        raise ValueError(f"align_ego_motion: levels and iters must be >= 1, got {levels}, {iters}")
+    B, N, _, H, W = target.shape
+    with torch.no_grad(), torch.autocast(device_type=target.device.type, enabled=False):
+        gray_t = _gray(target.reshape(B * N, 3, H, W).to(_DT))
+        gray_s = _gray(source.reshape(B * N, 3, H, W).to(_DT))
+        d = depth.reshape(B * N, 1, H, W).to(_DT)
+        Kt, Ks, E64 = K_tgt.reshape(B * N, 3, 3).to(_DT), K_src.reshape(B * N, 3, 3).to(_DT), E.to(_DT)
+        best = best_r = None
+        for T0 in starts:
+            T = _align_from(gray_t, gray_s, d, Kt, Ks, E64, T0.to(_DT), levels, iters, huber)
+            r = photometric_residual(target, source, depth, K_tgt, K_src, E, T)
+            r = torch.where(torch.isfinite(r) & torch.isfinite(T).all(-1).all(-1), r, torch.full_like(r, float("inf")))
+            if best is None:
+                best, best_r = T, r
+            else:
+                better = r < best_r
+                best = torch.where(better[:, None, None], T, best)
+                best_r = torch.where(better, r, best_r)
+        return best, best_r
