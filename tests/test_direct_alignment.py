@@ -100,7 +100,7 @@ def test_exact_depth_converges_in_two_steps_a_level(pairs):
 
 
 def test_the_starts_matter_and_the_lowest_residual_wins(pairs):
-    """From no motion alone some fast or backward pairs end in a wrong minimum (measured 25 cm mean, 4
+    """From no motion alone some fast or backward pairs end in a wrong minimum (measured 23.5 cm mean, 4
     pairs over 50 cm); adding +-1 m starts recovers them: the selection keeps each pair's lowest
     residual (inverted, it keeps the wrong minima)."""
     b, truth = pairs

@@ -160,7 +160,7 @@ class ModelConfig:
     pose_refine_starts: list = field(default_factory=lambda: [0.0, 1.0, -1.0])
     """Extra starting motions of the alignment, besides the pose net's: straight along the ego's x
     axis (forward), metres per frame.  Measured (exact depth, 32 held-out pairs): from no motion alone
-    4 of 32 pairs moving 1-1.5 m ended in a wrong minimum (25 cm mean error); from 0, +1 and -1 m, none
+    4 of 32 pairs moving 1-1.5 m ended in a wrong minimum (23.5 cm mean error); from 0, +1 and -1 m, none
     (1.4 cm)."""
 
     def __post_init__(self):
