@@ -29,11 +29,22 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-from .geometry import axis_angle_to_matrix, backproject, invert_se3, skew
+from .geometry import axis_angle_to_matrix, backproject, invert_se3, skew, transform_points
 
-__all__ = ["align_ego_motion", "ego_to_camera_jacobian", "photometric_residual"]
+__all__ = ["align_ego_motion", "ego_to_camera_jacobian", "forward_starts", "photometric_residual"]
 
 _DT = torch.float64
+
+
+def forward_starts(B: int, forward: Sequence[float], device=None) -> list[torch.Tensor]:
+    """Starting motions for :func:`align_ego_motion`: one [B,4,4] float64 per value, straight along the
+    ego's x axis (forward) by that many metres."""
+    out = []
+    for x in forward:
+        T = torch.eye(4, dtype=_DT, device=device).repeat(B, 1, 1)
+        T[:, 0, 3] = float(x)
+        out.append(T)
+    return out
 
 
 def ego_to_camera_jacobian(E: torch.Tensor) -> torch.Tensor:
@@ -74,7 +85,7 @@ def _scaled_K(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
 def _reproject(P: torch.Tensor, T_cam: torch.Tensor, K_src: torch.Tensor):
     """Target-camera points P [M,3,n] through T_cam [M,4,4] into the source camera: (points [M,3,n],
     u [M,n], v [M,n])."""
-    Ps = T_cam[:, :3, :3] @ P + T_cam[:, :3, 3:]
+    Ps = transform_points(T_cam, P)
     Z = Ps[:, 2].clamp_min(1e-3)
     u = K_src[:, 0, 0, None] * Ps[:, 0] / Z + K_src[:, 0, 2, None]
     v = K_src[:, 1, 1, None] * Ps[:, 1] / Z + K_src[:, 1, 2, None]
@@ -89,21 +100,33 @@ def _sample(img: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.
     return out, (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
 
 
+def _residual(gray_t, gray_s, depth, K_tgt, K_src, E, T_src_tgt) -> torch.Tensor:
+    """:func:`photometric_residual` on inputs already grey, float64 and flattened to [B·N, ...]."""
+    BN, _, H, W = gray_t.shape
+    B = T_src_tgt.shape[0]
+    T_cam = (invert_se3(E) @ T_src_tgt[:, None] @ E).reshape(BN, 4, 4)
+    Ps, u, v = _reproject(backproject(depth, K_tgt), T_cam, K_src)
+    s, inside = _sample(gray_s, u, v)
+    ok = (inside & (Ps[:, 2] > 1e-3)).to(_DT)
+    r = (s[:, 0] - gray_t.reshape(BN, -1)).abs()
+    return ((r * ok).sum(-1) / ok.sum(-1).clamp_min(1)).reshape(B, -1).mean(1)
+
+
+def _flatten(target, source, depth, K_tgt, K_src, E):
+    """The inputs of :func:`align_ego_motion` grey, float64 and flattened to [B·N, ...] (E stays [B,N,4,4])."""
+    B, N, _, H, W = target.shape
+    return (_gray(target.reshape(B * N, 3, H, W).to(_DT)), _gray(source.reshape(B * N, 3, H, W).to(_DT)),
+            depth.reshape(B * N, 1, H, W).to(_DT), K_tgt.reshape(B * N, 3, 3).to(_DT),
+            K_src.reshape(B * N, 3, 3).to(_DT), E.to(_DT))
+
+
 def photometric_residual(target: torch.Tensor, source: torch.Tensor, depth: torch.Tensor, K_tgt: torch.Tensor,
                          K_src: torch.Tensor, E: torch.Tensor, T_src_tgt: torch.Tensor) -> torch.Tensor:
     """[B]: the mean absolute grey-level difference between the target pixels and the source at
     their reprojection under ``T_src_tgt`` [B,4,4], over the pixels that land inside the source and
     in front of it, averaged over the cameras."""
-    B, N, _, H, W = target.shape
     with torch.no_grad():
-        Einv = invert_se3(E.to(_DT))
-        T_cam = (Einv @ T_src_tgt.to(_DT)[:, None] @ E.to(_DT)).reshape(B * N, 4, 4)
-        P = backproject(depth.reshape(B * N, 1, H, W).to(_DT), K_tgt.reshape(B * N, 3, 3).to(_DT))
-        Ps, u, v = _reproject(P, T_cam, K_src.reshape(B * N, 3, 3).to(_DT))
-        s, inside = _sample(_gray(source.reshape(B * N, 3, H, W).to(_DT)), u, v)
-        ok = (inside & (Ps[:, 2] > 1e-3)).to(_DT)
-        r = (s[:, 0] - _gray(target.reshape(B * N, 3, H, W).to(_DT)).reshape(B * N, -1)).abs()
-        return ((r * ok).sum(-1) / ok.sum(-1).clamp_min(1)).reshape(B, N).mean(1)
+        return _residual(*_flatten(target, source, depth, K_tgt, K_src, E), T_src_tgt.to(_DT))
 
 
 def _align_from(gray_t, gray_s, depth, K_tgt, K_src, E, T0, levels: int, iters: int, huber: float) -> torch.Tensor:
@@ -171,16 +194,12 @@ def align_ego_motion(target: torch.Tensor, source: torch.Tensor, depth: torch.Te
         raise ValueError("align_ego_motion: give at least one start")
     if levels < 1 or iters < 1:
         raise ValueError(f"align_ego_motion: levels and iters must be >= 1, got {levels}, {iters}")
-    B, N, _, H, W = target.shape
     with torch.no_grad(), torch.autocast(device_type=target.device.type, enabled=False):
-        gray_t = _gray(target.reshape(B * N, 3, H, W).to(_DT))
-        gray_s = _gray(source.reshape(B * N, 3, H, W).to(_DT))
-        d = depth.reshape(B * N, 1, H, W).to(_DT)
-        Kt, Ks, E64 = K_tgt.reshape(B * N, 3, 3).to(_DT), K_src.reshape(B * N, 3, 3).to(_DT), E.to(_DT)
+        flat = _flatten(target, source, depth, K_tgt, K_src, E)
         best = best_r = None
         for T0 in starts:
-            T = _align_from(gray_t, gray_s, d, Kt, Ks, E64, T0.to(_DT), levels, iters, huber)
-            r = photometric_residual(target, source, depth, K_tgt, K_src, E, T)
+            T = _align_from(*flat, T0.to(_DT), levels, iters, huber)
+            r = _residual(*flat, T)
             r = torch.where(torch.isfinite(r) & torch.isfinite(T).all(-1).all(-1), r, torch.full_like(r, float("inf")))
             if best is None:
                 best, best_r = T, r

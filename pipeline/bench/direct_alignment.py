@@ -13,7 +13,6 @@ scale is right), and seconds per pair.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,9 +20,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.bench.pose_alone import render_pairs, true_motion
+from pipeline.bench.pose_alone import exact_depth, render_pairs, true_motion
+from pipeline.fileio import write_atomic
 from pipeline.loader import collate
-from semismd.direct_alignment import align_ego_motion
+from semismd.direct_alignment import align_ego_motion, forward_starts
 from semismd.geometry import matrix_to_axis_angle
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -62,8 +62,7 @@ def run(cfg: DirectAlignmentBenchConfig, log=print) -> dict:
     b = collate(pairs)
     T_true = true_motion(b)
     B = T_true.shape[0]
-    dense = b["dense"][:, 0, :, 0].double()
-    exact = torch.where(dense > 0, dense, torch.full_like(dense, cfg.max_depth))
+    exact = exact_depth(b, cfg.max_depth)[:, 0, :, 0].double()
     gen = torch.Generator().manual_seed(0)
     depths = {
         "exact depth": exact,
@@ -73,15 +72,6 @@ def run(cfg: DirectAlignmentBenchConfig, log=print) -> dict:
         f"constant {cfg.constant_depth:g} m": torch.full_like(exact, cfg.constant_depth),
     }
     eye = torch.eye(4, dtype=torch.float64).repeat(B, 1, 1)
-
-    def starts(xs):
-        out = []
-        for x in xs:
-            T0 = eye.clone()
-            T0[:, 0, 3] = float(x)
-            out.append(T0)
-        return out
-
     mean_T = eye.clone()
     mean_T[:, :3, 3] = T_true[:, :3, 3].mean(0)
     rows = {"always the mean motion": _errors(mean_T, T_true), "always no motion": _errors(eye, T_true)}
@@ -90,7 +80,7 @@ def run(cfg: DirectAlignmentBenchConfig, log=print) -> dict:
     for name, depth, xs in cases:
         t0 = time.perf_counter()
         T, _ = align_ego_motion(b["images"][:, 0], b["images"][:, 1], depth, b["K"][:, 0], b["K"][:, 1], b["E"],
-                                starts(xs), levels=cfg.levels, iters=cfg.iters)
+                                forward_starts(B, xs), levels=cfg.levels, iters=cfg.iters)
         rows[name] = {**_errors(T, T_true), "seconds_per_pair": (time.perf_counter() - t0) / B}
         log(f"{name}: {rows[name]}")
     return {"config": cfg.__dict__, "pairs": B, "rows": rows}
@@ -124,10 +114,6 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     result = run(DirectAlignmentBenchConfig(**{k: getattr(args, k) for k in d.__dict__}))
     print(table(result))
-    path = Path(args.json)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, path)
+    write_atomic(args.json, json.dumps(result, indent=1))
     print(f"wrote {args.json}")
     return 0

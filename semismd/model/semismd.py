@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field, fields
 import torch
 import torch.nn as nn
 
-from ..direct_alignment import align_ego_motion
+from ..direct_alignment import align_ego_motion, forward_starts
 from ..geometry import camera_motion_from_ego, matrix_to_axis_angle, pose_vec_to_mat
 from .adapter import SemanticAdapter
 from .depth_decoder import NUM_SCALES, DepthDecoder, disp_to_depth
@@ -327,11 +327,7 @@ class SemiSMD(nn.Module):
         cfg = self.cfg
         B = axisangle.shape[0]
         T_net = pose_vec_to_mat(axisangle.detach().double(), translation.detach().double())
-        starts = [T_net]
-        for x in cfg.pose_refine_starts:
-            T0 = torch.eye(4, dtype=torch.float64, device=images.device).repeat(B, 1, 1)
-            T0[:, 0, 3] = float(x)
-            starts.append(T0)
+        starts = [T_net] + forward_starts(B, cfg.pose_refine_starts, images.device)
         T, _ = align_ego_motion(images[:, 0], images[:, 1], depth[:, 0, :, 0].detach(), K[:, 0], K[:, 1], E,
                                 starts, levels=cfg.pose_refine_levels, iters=cfg.pose_refine_iters)
         aa = matrix_to_axis_angle(T[:, :3, :3]).clamp(-cfg.pose_max_rotation, cfg.pose_max_rotation)
