@@ -166,14 +166,14 @@ def test_model_refinement_is_bounded_straight_through_and_falls_back(pairs):
 
 
 def test_model_forward_uses_the_alignment():
-    """The model's motion with pose_refine='direct' is the alignment's (untrained pose net: no
-    motion; aligned through the untrained depth: a motion along the ego's x), and 'none' keeps the
-    pose net's."""
+    """The model's motion with pose_refine='direct' (the default) is the alignment's (untrained pose
+    net: no motion; aligned through the untrained depth: a motion along the ego's x), and 'none'
+    keeps the pose net's."""
     world = SyntheticWorld(1, 2, H, W, seed=0, split="train")
     b = collate([world.build(world.specs()[0])])
     with torch.no_grad():
-        plain = _model()(b["images"], b["K"], b["E"])
-        refined = _model(pose_refine="direct")(b["images"], b["K"], b["E"])
+        plain = _model(pose_refine="none")(b["images"], b["K"], b["E"])
+        refined = _model()(b["images"], b["K"], b["E"])
     assert float(plain["translation"].abs().max()) == 0.0
     assert float(refined["translation"][0, 0].abs()) > 0.1
     np.testing.assert_allclose(refined["T_src_tgt"][0, :3, 3].numpy(), refined["translation"][0].numpy(), atol=1e-6)

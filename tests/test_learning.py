@@ -48,7 +48,12 @@ def _train(worlds: Path, tmp_path: Path, steps: int, *sets: str) -> list[dict]:
     tokens = ["--data.shards", str(worlds), "--runs_dir", str(tmp_path / "runs"), "--run", "learn",
               "--set", f"train.max_steps={steps}", "--set", "eval.every_steps=0", "--set", "eval.at_start=true",
               "--set", "checkpoint.every_steps=0", "--set", "eval.num_vis=0", "--set", "tracking.enabled=false",
-              "--set", "train.progress_bar=false", "--set", "data.num_workers=0", "--set", "data.val_num_workers=0"]
+              "--set", "train.progress_bar=false", "--set", "data.num_workers=0", "--set", "data.val_num_workers=0",
+              # 32 warm-up steps, as the learning benchmark's: with the recipe's quarter epoch (4 steps of
+              # these 16 pairs) the direct alignment's motion, right from step 1, lets the photometric
+              # terms' first full-size Adam steps drive the depth to its lower bound, where the sigmoid
+              # saturates and it never comes back (measured: dense AbsRel 0.98 from step 20 on)
+              "--set", "schedule.warmup_epochs=2"]
     for kv in sets:
         tokens += ["--set", kv]
     # Two threads, as measured: the trajectory depends on the float rounding of the thread count, and
@@ -84,20 +89,26 @@ def _settled(evals: list[dict]) -> tuple[float, float, float]:
 
 @pytest.mark.slow  # 2.5-3 minutes: the default suite keeps the cheaper checks of the same bugs (docs/testing.md)
 def test_a_short_run_learns_metric_depth_and_ego_motion_on_worlds_it_never_saw(worlds, tmp_path):
-    """120 steps of the full model (about a minute), evaluated every 20: validation AbsRel against the
+    """120 steps of the full model (about two minutes), evaluated every 20: validation AbsRel against the
     exact dense depth and the ego-motion error fall well below the untrained model's and δ<1.25 rises.
-    Measured (64x96, 2 threads, the paper's pose net of issue 18): step 0 dense AbsRel 0.742, δ<1.25
+    Measured (64x96, 2 threads, the motion by direct alignment, the default since 2026-12-24, 32
+    warm-up steps): step 0 dense AbsRel 0.742, δ<1.25 0.022, translation 83 cm/frame (aligned through
+    the untrained depth); the last three evaluations dense AbsRel 0.684 / 0.509 / 0.523, δ<1.25 0.32 /
+    0.40 / 0.50, translation 24 / 12 / 15 cm, LiDAR AbsRel 0.640 / 0.457 / 0.456: the dense bound
+    moved from 0.57 to 0.60 and the translation's from 80 to 40 cm (the paper's pose net scores ~70
+    here: a bound that catches the alignment's motion not reaching the output).
+    Before (the paper's pose net of issue 18, the recipe's 4 warm-up steps): step 0 dense AbsRel 0.742, δ<1.25
     0.022, translation 88 cm/frame (the untrained net predicts exactly no motion); the last three
     evaluations dense AbsRel 0.419 / 0.505 / 0.463, δ<1.25 0.47 / 0.24 / 0.51, translation 70 / 69 /
     69 cm, LiDAR AbsRel 0.363 / 0.481 / 0.398 (re-measured after the semantic term's fix of issue 18;
     before it 0.453 / 0.473 / 0.485 dense); with the fused optimizer (optim.fused, float rounding
     only) dense 0.457 / 0.416 / 0.400, δ<1.25 0.31 / 0.43 / 0.55, 65 / 68 / 67 cm, LiDAR 0.413 / 0.371
     / 0.341.  Fails when the schedule is not applied (lr 0), the
-    depth loss's gradient is cut or its sign flipped, the pose net receives no gradient, or the
-    evaluation reads another frame's truth."""
+    depth loss's gradient is cut or its sign flipped, the aligned motion does not reach the warp and
+    the output (the pose net's instead), or the evaluation reads another frame's truth."""
     evals = _train(worlds, tmp_path, 120, "eval.every_steps=20")
     first, last = _summary(evals[0]), _settled(evals)
-    assert len(evals) == 7 and first[0] > 0.6 and first[2] > 80, first  # the untrained model, for scale
+    assert len(evals) == 7 and first[0] > 0.6 and first[2] > 60, first  # the untrained model, for scale
     assert last[0] < LEARN_120["dense_abs_rel"], (first, last)
     assert last[1] > LEARN_120["dense_a1"], (first, last)
     assert last[2] < LEARN_120["trans_cm"], (first, last)
@@ -106,8 +117,12 @@ def test_a_short_run_learns_metric_depth_and_ego_motion_on_worlds_it_never_saw(w
 
 @pytest.mark.slow
 def test_a_longer_run_learns_depth_and_ego_motion(worlds, tmp_path):
-    """400 steps of the full model (25 epochs of the 16 pairs, about 8 minutes), evaluated every 50.
-    Measured (2 threads, the pose net of issue 18, after the semantic term's fix): the last three
+    """400 steps of the full model (25 epochs of the 16 pairs, about 9 minutes), evaluated every 50.
+    Measured (2 threads, the motion by direct alignment, 32 warm-up steps): the last three
+    evaluations dense AbsRel 0.397 / 0.400 / 0.397, δ<1.25 0.64 / 0.64 / 0.64, translation 11.0 / 9.8 /
+    8.8 cm, LiDAR AbsRel 0.337 / 0.343 / 0.339 (from 0.742, 0.022, 83, 0.744 at step 0): the
+    translation bound moved from 82 to 30 cm, the others kept.
+    Before (2 threads, the pose net of issue 18, after the semantic term's fix): the last three
     evaluations dense AbsRel 0.426 / 0.415 / 0.429, δ<1.25 0.57 / 0.58 / 0.58, translation 72 / 71 /
     71 cm, LiDAR AbsRel 0.361 / 0.352 / 0.364 (from 0.742, 0.022, 88, 0.744 at step 0; before the fix
     0.523 / 0.388 / 0.394 dense); with the fused optimizer (optim.fused, float rounding only) dense
@@ -135,15 +150,18 @@ def test_learning_benchmark_writes_one_curve_per_variant_and_switched_off_module
         "--minutes", "0.05", "--eval-minutes", "1", "--train-scenes", "1", "--train-frames", "2", "--val-scenes",
         "1", "--val-frames", "2", "--variants", "depth_only,no_sam", "--threads", "1", "--shards-dir",
         str(tmp_path / "shards"), "--runs-dir", str(tmp_path / "runs"), "--json", str(out),
-        "--set", "tracking.enabled=false", "--set", "data.num_workers=0", "--set", "data.val_num_workers=0"])
+        "--set", "tracking.enabled=false", "--set", "data.num_workers=0", "--set", "data.val_num_workers=0",
+        "--set", "model.pose_refine=none"])
     assert rc == 0
     res = json.loads(out.read_text())
     assert list(res["variants"]) == ["depth_only", "no_sam"] and out.with_suffix(".png").exists()
-    # the constant-motion yardsticks come from the worlds' trajectories; the untrained net predicts no
-    # motion, so the trainer's evaluation of it must score the "no motion" yardstick
+    # the constant-motion yardsticks come from the worlds' trajectories; the untrained pose net predicts
+    # no motion, so the trainer's evaluation of it must score the "no motion" yardstick (hence the pose
+    # net's own motion here, pose_refine none: the default aligns a motion through the untrained depth)
     base = res["config"]["motion_baselines"]
     assert base["mean"]["val_cm"] < base["zero"]["val_cm"]
     for v in res["variants"].values():
+        assert v["pose_refine"] == "none"  # recorded: --report tells the recipes' motions apart
         assert v["points"][0]["trans_cm"] == pytest.approx(base["zero"]["val_cm"], rel=1e-4)
     for name, v in res["variants"].items():
         pts = v["points"]
@@ -353,13 +371,14 @@ def test_train_lidar_gives_the_training_worlds_a_denser_lidar_and_leaves_validat
 # 20 % above what was measured, translation 15 % (its swing between evaluations was 2 cm), δ<1.25
 # below the measured median.  Not the goals of issue 18 (dense AbsRel 0.10, 5 cm), which the model
 # does not reach yet: docs/benchmarks.md, the learning benchmark.
-LEARN_120 = {"dense_abs_rel": 0.57, "dense_a1": 0.30, "trans_cm": 80.0, "abs_rel": 0.52}
-LEARN_400 = {"dense_abs_rel": 0.50, "dense_a1": 0.50, "trans_cm": 82.0, "abs_rel": 0.45}
+LEARN_120 = {"dense_abs_rel": 0.60, "dense_a1": 0.30, "trans_cm": 40.0, "abs_rel": 0.52}
+LEARN_400 = {"dense_abs_rel": 0.50, "dense_a1": 0.50, "trans_cm": 30.0, "abs_rel": 0.45}
 
 
-def _result(started, variants, *, extra=(), height=64, mean_val_cm=42.4, seeds=None):
+def _result(started, variants, *, extra=(), height=64, mean_val_cm=42.4, seeds=None, motions=None):
     """A learning-benchmark JSON as main() writes it: variants {key: (variant, overrides, [(step, dense)])};
-    ``seeds`` {key: seed} (an entry without one is a file written before the seed was recorded)."""
+    ``seeds`` {key: seed} (an entry without one is a file written before the seed was recorded);
+    ``motions`` {key: model.pose_refine} (without: a file written before it was recorded)."""
     def pt(step, dense):
         return {"step": step, "minutes": step / 60, "dense_abs_rel": dense, "dense_a1": 0.5, "abs_rel": dense - 0.05,
                 "a1": 0.6, "trans_cm": 45.0, "rot_deg": 0.2, "spread_cm": 0.0, "train_trans_cm": 40.0}
@@ -369,7 +388,8 @@ def _result(started, variants, *, extra=(), height=64, mean_val_cm=42.4, seeds=N
            "motion_baselines": {"mean": {"train_cm": 35.5, "val_cm": mean_val_cm}}}
     return {"config": cfg, "variants": {k: {"variant": name, "repeat": 1, "overrides": list(over),
                                             "points": [pt(*x) for x in pts],
-                                            **({"seed": seeds[k]} if k in (seeds or {}) else {})}
+                                            **({"seed": seeds[k]} if k in (seeds or {}) else {}),
+                                            **({"pose_refine": motions[k]} if k in (motions or {}) else {})}
                                         for k, (name, over, pts) in variants.items()}}
 
 
@@ -380,7 +400,8 @@ def test_report_compares_variants_of_several_invocations_and_counts_a_variant_ag
     variant is read at its evaluation at 1,400, not its end at 1,800), and ``full`` measured in both
     with the same recipe and another seed is two runs of it (``full``, ``full.2``: the summary's mean
     of their ends is the closed form 0.35); a third file written before seeds were recorded, whose
-    seed is in its --set (``train.seed=2``), is a third run (the seed is not part of the recipe).
+    seed is in its --set (``train.seed=2``), is a third run (the seed is not part of the recipe; its
+    recorded ``pose_refine: none`` is what the other files, written before it was recorded, trained).
     Bugs it catches: a file's variants replacing the other's (one run of ``full``), the equal-steps
     row taken per file, not over the merged set, the seed's --set counted as another recipe, the
     untrained row taken from the first variant alone (each seed initialises another network)."""
@@ -416,17 +437,19 @@ def test_report_compares_variants_of_several_invocations_and_counts_a_variant_ag
 
     c = tmp_path / "c.json"
     c.write_text(json.dumps(_result("20261224-010000", {"full": ("full", [], [(0, 0.71), (1500, 0.5)])},
-                                    extra=[*ema, "train.seed=2"])))
+                                    extra=[*ema, "train.seed=2"], motions={"full": "none"})))
     merged = merge_results([a, b, c])
     assert merged["variants"]["full.3"]["seed"] == 2 and summary(merged)["full"]["seeds"] == [0, 1, 2]
 
 
-@pytest.mark.parametrize("case", ["other worlds", "other recipe", "same seed", "same invocation", "damaged",
-                                  "no points"])
+@pytest.mark.parametrize("case", ["other worlds", "other recipe", "other motion", "same seed", "same invocation",
+                                  "damaged", "no points"])
 def test_report_refuses_results_that_cannot_be_compared_naming_the_file(tmp_path, capsys, case):
     """Exit 2 and a message naming the file and what differs: results on other worlds (a size, or the
     worlds' own trajectories: the motion baselines differ), one name for two recipes (``full`` with and
-    without the weight average is not two runs of one variant), one recipe with one seed twice (the
+    without the weight average is not two runs of one variant; nor is ``full`` before and after the
+    recipe's motion became the direct alignment's, a file without the field being one written
+    before), one recipe with one seed twice (the
     second retraces the first step for step: here the recipe's seed, 0, once recorded and once
     implied), the same invocation given twice (its runs would count as repeats of themselves), a
     damaged file, an entry without points."""
@@ -440,6 +463,9 @@ def test_report_refuses_results_that_cannot_be_compared_naming_the_file(tmp_path
         "other worlds": (_result("s2", {"x": ("x", [], [(0, 0.7)])}, height=128), "config.height is 128"),
         "other recipe": (_result("s2", {"full": ("full", [], [(0, 0.7)])}, extra=["train.ema_decay=0.995"]),
                          "variant 'full' was trained with train.ema_decay=0.995"),
+        "other motion": (_result("s2", {"full": ("full", [], [(0, 0.7)])}, seeds={"full": 1},
+                                 motions={"full": "direct"}),
+                         "variant 'full' was trained with the recipe as shipped (model.pose_refine direct)"),
         "same seed": (_result("s2", {"full": ("full", [], [(0, 0.7), (200, 0.4)])}), "'full' with seed 0 again"),
         "same invocation": (_result("s1", {"x": ("x", [], [(0, 0.7)])}), "the same invocation"),
         "damaged": (None, "not JSON"),

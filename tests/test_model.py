@@ -6,6 +6,8 @@ for the depth mapping and SAM preprocessing.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import warnings
 
@@ -86,7 +88,11 @@ def test_output_shapes(B, head, scales):
     assert out["axisangle"].shape == out["translation"].shape == (B, 3)
     assert out["T_src_tgt"].shape == (B, 4, 4) and out["T_cam"].shape == (B, 6, 4, 4)
     # the zero pose head: the untrained net predicts exactly no motion, in eval mode too (fresh BatchNorm
-    # statistics made the previous net's "untrained" motion 150 cm / 2.3 deg in eval mode)
+    # statistics made the previous net's "untrained" motion 150 cm / 2.3 deg in eval mode).  The pose
+    # net's own motion: the default refines it by direct alignment (tests/test_direct_alignment.py)
+    model.cfg = dataclasses.replace(model.cfg, pose_refine="none")
+    with torch.no_grad():
+        out = model(*make_batch(B))
     assert out["translation"].abs().max() == 0 and out["axisangle"].abs().max() == 0
     model.train()
     out = model(*make_batch(B))
@@ -319,7 +325,8 @@ def test_one_ego_motion_moves_every_camera_consistently(raw):
     motion of another camera's extrinsics, the bound's tanh missing or scaled wrong."""
     torch.manual_seed(0)
     N = 6
-    model = SemiSMD(ModelConfig(**SMALL, use_sam=False, use_stst=False)).eval()
+    # the pose net's motion (the default refines it by direct alignment: tests/test_direct_alignment.py)
+    model = SemiSMD(ModelConfig(**SMALL, use_sam=False, use_stst=False, pose_refine="none")).eval()
     model.pose.head[-1] = _ConstantHead(raw)
     o = np.asarray(raw)
     w = model.cfg.pose_max_rotation * np.tanh(o[:3])

@@ -11,8 +11,9 @@ ego-motion error (cm and degrees per frame) on the validation pairs and on the t
 trainer's running mean since the previous evaluation).  ``jobs/train_synthetic.py`` with the same
 shards and ``--train.max_minutes`` learns the same: this module only calls the trainer.
 
-Variants: ``full``, ``no_stst``, ``no_sam``, ``no_dm``, ``no_curvature``, ``no_depth``, ``depth_only``
-(the sparse depth loss alone), any named ablation of ``jobs/configs/ablations/`` (e.g. ``t3-1``), and
+Variants: ``full``, ``paper_pose`` (the motion is the pose net's, ``model.pose_refine=none``: the
+paper's form, without the direct alignment the recipe uses), ``no_stst``, ``no_sam``, ``no_dm``,
+``no_curvature``, ``no_depth``, ``depth_only`` (the sparse depth loss alone), any named ablation of ``jobs/configs/ablations/`` (e.g. ``t3-1``), and
 ``NAME=key=value;key=value`` for an ad-hoc variant (``lr2e4=optim.lr=2e-4``).
 
 ``--repeats N`` trains every variant N times, interleaved (``full, depth_only, full, depth_only``):
@@ -59,6 +60,7 @@ RECIPE = REPO_ROOT / "jobs" / "configs" / "synthetic.yaml"
 # The variants of issues 9 and 18 (the paper's Tables III/IV switches, one at a time from the full model).
 VARIANTS = {
     "full": [],
+    "paper_pose": ["--set", "model.pose_refine=none"],  # the paper's pose net's motion, no alignment
     "no_stst": ["--set", "model.use_stst=false"],
     "no_sam": ["--set", "model.use_sam=false", "--set", "loss.use_semantic=false"],
     "no_dm": ["--set", "model.use_depth_in_pose=false"],
@@ -364,7 +366,7 @@ def merge_results(paths: list[Path]) -> dict:
 
     Every file must hold the same worlds (``SAME_WORLDS`` of its ``config``).  A variant that comes
     again with the same recipe (its ``overrides`` and the invocation's ``--set`` extras, the seed left
-    out) and another seed is another run of it and becomes ``NAME.2`` ..., as ``--repeats`` names
+    out, and the ``model.pose_refine`` it trained with: ``_motion_of``) and another seed is another run of it and becomes ``NAME.2`` ..., as ``--repeats`` names
     them, so the summary averages the runs; the same name with another recipe is refused, and so is
     the same recipe with the same seed (the trainer reseeds every step from the seed, so that run
     follows the first one's trajectory step for step: the same run stopped elsewhere, which would
@@ -408,7 +410,7 @@ def merge_results(paths: list[Path]) -> dict:
                 seed = int(v["seed"]) if v.get("seed") is not None else _seed_of([*over, *extra])
             except (TypeError, ValueError):
                 raise ReportError(f"{path}: variants.{key}: its seed is not an integer") from None
-            recipe = (tuple(_without_seed(over)), tuple(_without_seed(extra)))
+            recipe = (tuple(_without_seed(over)), tuple(_without_seed(extra)), _motion_of(v, [*over, *extra]))
             if name in recipes and recipes[name][0] != recipe:
                 raise ReportError(f"{path}: variant {name!r} was trained with {_recipe_text(recipe)} but in "
                                   f"{recipes[name][1]} with {_recipe_text(recipes[name][0])}: another recipe "
@@ -455,9 +457,21 @@ def _seed_of(tokens: list[str]) -> int:
     return load_config(RECIPE).train.seed
 
 
+def _motion_of(v: dict, tokens: list[str]) -> str:
+    """A variant's ``model.pose_refine``: recorded, else (files written before it was) the last
+    ``model.pose_refine=`` of its tokens, else ``none``, the recipe's until 2026-12-24: an old file's
+    ``full`` is not the same recipe as today's."""
+    if v.get("pose_refine"):
+        return str(v["pose_refine"])
+    for tok in reversed(tokens):
+        if tok.startswith("model.pose_refine="):
+            return tok.partition("=")[2]
+    return "none"
+
+
 def _recipe_text(recipe: tuple) -> str:
-    over, extra = recipe
-    return " ".join(over + extra) or "the recipe as shipped"
+    over, extra, motion = recipe
+    return f"{' '.join(over + extra) or 'the recipe as shipped'} (model.pose_refine {motion})"
 
 
 def report(result: dict) -> str:
@@ -604,7 +618,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n=== variant {key}: {' '.join(over) or '(the recipe as shipped)'}, seed {cfg.train.seed}", flush=True)
         res = run(cfg)
         result["variants"][key] = {"variant": name, "repeat": repeat, "seed": cfg.train.seed, "overrides": over,
-                                   "steps": res.step,
+                                   "pose_refine": cfg.model.pose_refine, "steps": res.step,
                                    "run_dir": str(res.run_dir), "points": read_points(Path(res.run_dir))}
         if res.signal is not None:
             # The operator's SIGTERM stopped this variant's training (checkpoint saved): it stops the

@@ -13,6 +13,9 @@ decoder's features, so they learn with it):
 ``trainable="pose"`` trains the pose network only, on the features of the untrained (frozen) encoder,
 STST and depth decoder: the fast form the default test suite uses (no backward beyond the pose net).
 
+The recipe's ``model.pose_refine`` is overridden with ``none``: this measures the pose network itself,
+not the direct alignment that refines its motion by default (``jobs/benchmark_direct_alignment.py``).
+
 Reported every ``eval_every`` steps: the translation (cm/frame) and rotation (°/frame) error on a
 fixed probe of training pairs and on the validation pairs, in eval mode, beside the two
 predictors a learner must beat: always the training pairs' mean motion, and no motion.
@@ -123,7 +126,9 @@ def run(cfg: PoseAloneConfig, log=print) -> dict:
     eye = torch.eye(4, dtype=torch.float64)[None]
     baselines = {"mean": {"train": _baseline(probe, mean_T), "val": _baseline(val_b, mean_T)},
                  "zero": {"train": _baseline(probe, eye), "val": _baseline(val_b, eye)}}
-    mcfg = ModelConfig(**cfg.model)
+    # the pose NET is measured: the direct alignment (the default, model.pose_refine) would replace its
+    # motion by one found from the depth and the images (jobs/benchmark_direct_alignment.py measures that)
+    mcfg = ModelConfig(**{**cfg.model, "pose_refine": "none"})
     model = SemiSMD(mcfg)
     model.train()
     if cfg.trainable == "pose":

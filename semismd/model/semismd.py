@@ -144,15 +144,17 @@ class ModelConfig:
     level, H/2 ... H/32; 2: H/2 and H/4).  At 64x96 the coarse grids (4x6, 2x3) hold few cells within
     r of each other, and a linear read of their profiles added error to the fine levels' (measured,
     docs/benchmarks.md)."""
-    pose_refine: str = "none"
-    """'none' (the paper's): the motion is the pose net's.  'direct': an OPTION THAT CHANGES THE
-    METHOD: the motion is refined by direct alignment (``semismd.direct_alignment``: Gauss-Newton on
-    the grey-level reprojection error of every camera at once, through the predicted target depth,
-    coarse to fine), started from the pose net's motion and from ``pose_refine_starts``; the best per
-    pair by its photometric residual.  No gradient flows through the alignment: the pose net gets the
-    loss's gradient as if it had predicted the aligned motion (straight through), the depth gets it
-    through the warp as before.  Measured: with the exact depth it recovers the synthetic motion to
-    ~1 cm/frame where every pose net of the paper's form predicts one motion for every pair."""
+    pose_refine: str = "direct"
+    """'direct' (the default, A DEPARTURE FROM THE PAPER, docs/decisions.md): the motion is refined
+    by direct alignment (``semismd.direct_alignment``: Gauss-Newton on the grey-level reprojection
+    error of every camera at once, through the predicted target depth, coarse to fine), started from
+    the pose net's motion and from ``pose_refine_starts``; the best per pair by its photometric
+    residual.  No gradient flows through the alignment: the pose net gets the loss's gradient as if it
+    had predicted the aligned motion (straight through), the depth gets it through the warp as before.
+    'none' (the paper's form): the motion is the pose net's.  Measured (issue 18, the learning
+    benchmark): the paper's pose net predicts one motion for every pair (45 cm/frame held out, what
+    the training mean scores); with the alignment 7.6-8.2 cm, and the depth ends lower; with the
+    exact depth the alignment alone recovers the synthetic motion to ~1.4 cm/frame."""
     pose_refine_levels: int = 4
     """Pyramid levels of the alignment (4: 1/8, 1/4, 1/2, 1 of the image)."""
     pose_refine_iters: int = 5
