@@ -177,6 +177,9 @@ def _align_from(gray_t, gray_s, depth, K_tgt, K_src, E, T0, levels: int, iters: 
     return T
 
 
+# Eager inside a compiled model (train.compile): under no_grad, a loop of starts x levels x steps with a
+# choice per pair; torch.compile would unroll it into one long graph, minutes to build for no gain.
+@torch.compiler.disable
 def align_ego_motion(target: torch.Tensor, source: torch.Tensor, depth: torch.Tensor, K_tgt: torch.Tensor,
                      K_src: torch.Tensor, E: torch.Tensor, starts: Sequence[torch.Tensor], levels: int = 4,
                      iters: int = 5, huber: float = 0.05) -> tuple[torch.Tensor, torch.Tensor]:
