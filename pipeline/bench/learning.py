@@ -447,11 +447,19 @@ def _without_seed(tokens: list[str]) -> list[str]:
     return out
 
 
+def _last_set(tokens: list[str], key: str) -> str | None:
+    """The value of the last ``key=value`` among these override tokens (the one that wins), else None."""
+    for tok in reversed(tokens):
+        if tok.startswith(key + "="):
+            return tok.partition("=")[2]
+    return None
+
+
 def _seed_of(tokens: list[str]) -> int:
     """The training seed these override tokens give the recipe: the last ``train.seed=``, else the recipe's."""
-    for tok in reversed(tokens):
-        if tok.startswith("train.seed="):
-            return int(tok.partition("=")[2])
+    seed = _last_set(tokens, "train.seed")
+    if seed is not None:
+        return int(seed)
     from pipeline.train.config import load_config
 
     return load_config(RECIPE).train.seed
@@ -463,10 +471,7 @@ def _motion_of(v: dict, tokens: list[str]) -> str:
     ``full`` is not the same recipe as today's."""
     if v.get("pose_refine"):
         return str(v["pose_refine"])
-    for tok in reversed(tokens):
-        if tok.startswith("model.pose_refine="):
-            return tok.partition("=")[2]
-    return "none"
+    return _last_set(tokens, "model.pose_refine") or "none"
 
 
 def _recipe_text(recipe: tuple) -> str:
