@@ -24,11 +24,9 @@ from pipeline.train.trainer import job_main  # noqa: E402
 # The demo world: 4 scenes x 8 frames = 32 training pairs, 2 x 4 = 8 validation pairs, 64x96 px.
 DEMO_WORLD = {"train": (4, 8), "val": (2, 4)}
 DEMO_SIZE = (64, 96)
-# The synthetic recipe's CPU schedule (lr 5e-4) for 3 epochs: 96 steps, with one epoch (32 steps) of
-# warm-up, not the recipe's quarter: the direct alignment gives the warp a motion from step 1, and with
-# 4 warm-up steps (16 pairs) the photometric terms drove the untrained depth to its lower bound, where it
-# stays (docs/decisions.md).
-DEMO_TRAIN = ["--train.epochs", "3", "--schedule.warmup_epochs", "1", "--train.log_every", "8", "--eval.at_start", "true",
+# The synthetic recipe's CPU schedule (lr 5e-4) for 3 epochs: 96 steps, the first 32 of them warm-up
+# (the recipe's floor, schedule.warmup_min_steps: its quarter epoch would be 8).
+DEMO_TRAIN = ["--train.epochs", "3", "--train.log_every", "8", "--eval.at_start", "true",
               "--eval.every_steps", "48", "--checkpoint.every_steps", "48", "--data.num_workers", "1",
               "--data.val_num_workers", "1"]
 

@@ -48,12 +48,9 @@ def _train(worlds: Path, tmp_path: Path, steps: int, *sets: str) -> list[dict]:
     tokens = ["--data.shards", str(worlds), "--runs_dir", str(tmp_path / "runs"), "--run", "learn",
               "--set", f"train.max_steps={steps}", "--set", "eval.every_steps=0", "--set", "eval.at_start=true",
               "--set", "checkpoint.every_steps=0", "--set", "eval.num_vis=0", "--set", "tracking.enabled=false",
-              "--set", "train.progress_bar=false", "--set", "data.num_workers=0", "--set", "data.val_num_workers=0",
-              # 32 warm-up steps, as the learning benchmark's: with the recipe's quarter epoch (4 steps of
-              # these 16 pairs) the direct alignment's motion, right from step 1, lets the photometric
-              # terms' first full-size Adam steps drive the depth to its lower bound, where the sigmoid
-              # saturates and it never comes back (measured: dense AbsRel 0.98 from step 20 on)
-              "--set", "schedule.warmup_epochs=2"]
+              "--set", "train.progress_bar=false", "--set", "data.num_workers=0", "--set", "data.val_num_workers=0"]
+    # The recipe warms up for 32 steps here (its floor, schedule.warmup_min_steps; a quarter epoch of
+    # these 16 pairs is 4, with which the depth collapsed to its lower bound: dense AbsRel 0.98 for good)
     for kv in sets:
         tokens += ["--set", kv]
     # Two threads, as measured: the trajectory depends on the float rounding of the thread count, and

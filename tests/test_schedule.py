@@ -44,6 +44,19 @@ def test_warmup_start_ratio_and_no_warmup():
     assert s0(0) == 1.0 and s0(10) == pytest.approx(0.5)
 
 
+def test_warmup_floor_in_steps():
+    """schedule.warmup_min_steps: a short warm-up (a quarter of 16 steps = 4) is lengthened to the floor
+    (32), capped at the run's length (20 steps in all), and a warm-up of 0 stays 0 (no warm-up asked)."""
+    s = build_schedule(1.0, steps_per_epoch=16, epochs=10, warmup_epochs=0.25, warmup_min_steps=32)
+    assert s.warmup_steps == 32 and s(0) == pytest.approx(1 / 32) and s(31) == pytest.approx(1.0)
+    assert build_schedule(1.0, 16, 10, 0.25).warmup_steps == 4                       # no floor: a quarter
+    assert build_schedule(1.0, 16, 10, 5, warmup_min_steps=32).warmup_steps == 80     # above the floor: as asked
+    assert build_schedule(1.0, 10, 2, 0.5, warmup_min_steps=32).warmup_steps == 20    # capped at the total
+    assert build_schedule(1.0, 16, 10, 0, warmup_min_steps=32).warmup_steps == 0      # none asked: none
+    with pytest.raises(ValueError, match="warmup_min_steps"):
+        build_schedule(1.0, 16, 10, 0.25, warmup_min_steps=-1)
+
+
 def test_bad_arguments_are_refused():
     with pytest.raises(ValueError, match="warmup_steps"):
         WarmupCosine(base_lr=1.0, total_steps=10, warmup_steps=11)

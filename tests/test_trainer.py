@@ -159,19 +159,22 @@ def _closed_form_lr(step, base, warmup, total, min_ratio):
     return base * (min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * (step - warmup) / (total - warmup))))
 
 
-def test_the_schedule_is_what_the_optimizer_applies_at_every_step(tmp_path, shards):
+@pytest.mark.parametrize("floor, warmup", [(0, 3), (4, 4)])
+def test_the_schedule_is_what_the_optimizer_applies_at_every_step(tmp_path, shards, floor, warmup):
     """Issue 10.4: with warm-up and decay (3 samples: 3 steps per epoch, 2 epochs = 6 steps, 1 warm-up
     epoch, min_lr_ratio 0.1), the lr in the optimizer at each of its steps is the closed form of that
-    step, also where train.max_steps stops before the schedule's end (the schedule spans all epochs)."""
+    step, also where train.max_steps stops before the schedule's end (the schedule spans all epochs).
+    With schedule.warmup_min_steps 4 the warm-up lasts 4 steps, not the epoch's 3 (catches the floor
+    not passed from the config to the schedule)."""
     seen, handle = _lr_spy()
     try:
         res = tr.run(_cfg(tmp_path, shards / "three", run="lr", optim={"lr": 1e-3}, tracking={"enabled": False},
-                          schedule={"warmup_epochs": 1, "min_lr_ratio": 0.1},
+                          schedule={"warmup_epochs": 1, "min_lr_ratio": 0.1, "warmup_min_steps": floor},
                           train={"epochs": 2, "max_steps": 5, "log_every": 5}))
     finally:
         handle.remove()
     assert res.step == 5 and res.nonfinite_skipped == 0
-    assert seen == pytest.approx([_closed_form_lr(s, 1e-3, 3, 6, 0.1) for s in range(5)], rel=1e-12)
+    assert seen == pytest.approx([_closed_form_lr(s, 1e-3, warmup, 6, 0.1) for s in range(5)], rel=1e-12)
 
 
 @pytest.mark.parametrize("name", ["adam", "adamw"])
@@ -222,7 +225,8 @@ def test_a_resume_takes_optim_fused_from_its_config_not_from_the_checkpoint(tmp_
 
 
 def test_resume_continues_run_and_matches_uninterrupted(tmp_path, shards, capsys):
-    sched = {"warmup_epochs": 1, "min_lr_ratio": 0.2}  # so that a resume that restarts the schedule shows
+    # a warm-up of one epoch, 3 steps (the recipe's 32-step floor off), so that a resume that restarts the schedule shows
+    sched = {"warmup_epochs": 1, "min_lr_ratio": 0.2, "warmup_min_steps": 0}
     over = dict(train={"epochs": 2, "max_steps": 2, "log_every": 1}, data={"shuffle_buffer": 4}, schedule=sched)
     a = tr.run(_cfg(tmp_path, shards / "three", run="split", **over))
     assert a.step == 2 and a.steps_per_epoch == 3  # stopped mid-epoch

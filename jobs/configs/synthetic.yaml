@@ -27,6 +27,10 @@ optim:
   lr: 5.0e-4
 schedule:
   warmup_epochs: 0.25
+  # ...and never under 32 steps: with the direct alignment's motion in the warp from step 1, a
+  # 16-pair world's quarter epoch (4 steps) let the photometric terms drive the untrained depth to
+  # its lower bound for good (docs/decisions.md).  The learning benchmark's 1,024 pairs: 32 anyway.
+  warmup_min_steps: 32
 train:
   epochs: 10
   log_every: 10

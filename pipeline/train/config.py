@@ -104,6 +104,10 @@ class ScheduleConfig:
     warmup_epochs: float = 5.0
     min_lr_ratio: float = 0.0  # final lr = lr * min_lr_ratio
     warmup_start_ratio: float = 0.0  # lr at step 0 = lr * (warmup_start_ratio + (1 - ratio) / warmup_steps)
+    # a warm-up (warmup_epochs > 0) lasts at least this many optimizer steps: the direct alignment's
+    # motion reaches the untrained depth at full strength from the first step, and 4 warm-up steps
+    # drove it to its lower bound for good (docs/decisions.md); 0 = no floor
+    warmup_min_steps: int = 0
 
 
 @dataclass
@@ -232,6 +236,7 @@ def _validate_trainer_sections(cfg: TrainConfig) -> None:
     _check(cfg.schedule.warmup_epochs >= 0, "schedule.warmup_epochs", "must be >= 0")
     _check(0 <= cfg.schedule.min_lr_ratio <= 1, "schedule.min_lr_ratio", "must be in [0, 1]")
     _check(0 <= cfg.schedule.warmup_start_ratio <= 1, "schedule.warmup_start_ratio", "must be in [0, 1]")
+    _check(cfg.schedule.warmup_min_steps >= 0, "schedule.warmup_min_steps", "must be >= 0")
     _check(cfg.train.epochs >= 1, "train.epochs", "must be >= 1")
     _check(cfg.schedule.warmup_epochs <= cfg.train.epochs, "schedule.warmup_epochs", "must not exceed train.epochs")
     _check(cfg.train.max_steps >= 0, "train.max_steps", "must be >= 0")

@@ -52,12 +52,23 @@ class WarmupCosine:
 
 
 def build_schedule(base_lr: float, steps_per_epoch: int, epochs: int, warmup_epochs: float,
-                   min_lr_ratio: float = 0.0, start_ratio: float = 0.0) -> WarmupCosine:
-    """The paper's schedule in steps: ``epochs * steps_per_epoch`` steps, ``round(warmup_epochs * steps_per_epoch)`` of warm-up."""
+                   min_lr_ratio: float = 0.0, start_ratio: float = 0.0,
+                   warmup_min_steps: int = 0) -> WarmupCosine:
+    """The paper's schedule in steps: ``epochs * steps_per_epoch`` steps, ``round(warmup_epochs * steps_per_epoch)`` of warm-up.
+
+    ``warmup_min_steps``: a warm-up (``warmup_epochs > 0``) lasts at least this many steps, so a
+    small dataset's fraction of an epoch still warms up (``warmup_epochs = 0`` keeps no warm-up).
+    Both are capped at the run's ``total`` steps.
+    """
     if steps_per_epoch < 1:
         raise ValueError(f"build_schedule: steps_per_epoch must be >= 1, got {steps_per_epoch}")
+    if warmup_min_steps < 0:
+        raise ValueError(f"build_schedule: warmup_min_steps must be >= 0, got {warmup_min_steps}")
     total = epochs * steps_per_epoch
-    warmup = min(total, int(round(warmup_epochs * steps_per_epoch)))
+    warmup = int(round(warmup_epochs * steps_per_epoch))
+    if warmup_epochs > 0:
+        warmup = max(warmup, warmup_min_steps)
+    warmup = min(total, warmup)
     return WarmupCosine(base_lr=base_lr, total_steps=total, warmup_steps=warmup,
                         min_lr_ratio=min_lr_ratio, start_ratio=start_ratio)
 

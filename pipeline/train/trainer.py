@@ -975,7 +975,8 @@ def _setup(cfg: TrainConfig, acc, stop: StopSignal, cleanup: contextlib.ExitStac
     total_steps = cfg.train.epochs * steps_per_epoch
     stop_step = min(total_steps, cfg.train.max_steps) if cfg.train.max_steps else total_steps
     schedule = build_schedule(cfg.optim.lr, steps_per_epoch, cfg.train.epochs, cfg.schedule.warmup_epochs,
-                              cfg.schedule.min_lr_ratio, cfg.schedule.warmup_start_ratio)
+                              cfg.schedule.min_lr_ratio, cfg.schedule.warmup_start_ratio,
+                              cfg.schedule.warmup_min_steps)
 
     # -- 2. run folder (rank 0 decides, under the folder's lock) ------------------------------------
     uri, default_store = resolve_tracking_uri(cfg.tracking.tracking_uri, _job_dir(cfg))
