@@ -72,6 +72,14 @@ def _gradients(g: torch.Tensor) -> torch.Tensor:
     return torch.cat([gx, gy], 1)
 
 
+def _eroded(valid: torch.Tensor) -> torch.Tensor:
+    """[M,1,h,w] {0,1} -> 1 where the pixel and its 8 neighbours are valid (the gradient's stencil and the
+    bilinear sample's four)."""
+    if bool(valid.min() > 0.5):
+        return valid
+    return 1.0 - F.max_pool2d(1.0 - valid, 3, stride=1, padding=1)
+
+
 def _scaled_K(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
     """Intrinsics of an image resized by (sx, sy) (area resampling: pixel centres at (u + 0.5) s - 0.5)."""
     Ks = K.clone()
@@ -100,36 +108,41 @@ def _sample(img: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.
     return out, (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
 
 
-def _residual(gray_t, gray_s, depth, K_tgt, K_src, E, T_src_tgt) -> torch.Tensor:
+def _residual(gray_t, gray_s, depth, K_tgt, K_src, E, valid, T_src_tgt) -> torch.Tensor:
     """:func:`photometric_residual` on inputs already grey, float64 and flattened to [B·N, ...]."""
     BN, _, H, W = gray_t.shape
     B = T_src_tgt.shape[0]
     T_cam = (invert_se3(E) @ T_src_tgt[:, None] @ E).reshape(BN, 4, 4)
     Ps, u, v = _reproject(backproject(depth, K_tgt), T_cam, K_src)
-    s, inside = _sample(gray_s, u, v)
-    ok = (inside & (Ps[:, 2] > 1e-3)).to(_DT)
+    s, inside = _sample(torch.cat([gray_s, valid], 1), u, v)
+    ok = (inside & (Ps[:, 2] > 1e-3) & (valid.reshape(BN, -1) > 0.5) & (s[:, 1] > 1 - 1e-6)).to(_DT)
     r = (s[:, 0] - gray_t.reshape(BN, -1)).abs()
     return ((r * ok).sum(-1) / ok.sum(-1).clamp_min(1)).reshape(B, -1).mean(1)
 
 
-def _flatten(target, source, depth, K_tgt, K_src, E):
-    """The inputs of :func:`align_ego_motion` grey, float64 and flattened to [B·N, ...] (E stays [B,N,4,4])."""
+def _flatten(target, source, depth, K_tgt, K_src, E, valid):
+    """The inputs of :func:`align_ego_motion` grey, float64 and flattened to [B·N, ...] (E stays
+    [B,N,4,4]); ``valid`` None -> every pixel."""
     B, N, _, H, W = target.shape
+    valid = torch.ones(B * N, 1, H, W, dtype=_DT, device=target.device) if valid is None else \
+        (valid.reshape(B * N, 1, H, W) > 0.5).to(_DT)
     return (_gray(target.reshape(B * N, 3, H, W).to(_DT)), _gray(source.reshape(B * N, 3, H, W).to(_DT)),
             depth.reshape(B * N, 1, H, W).to(_DT), K_tgt.reshape(B * N, 3, 3).to(_DT),
-            K_src.reshape(B * N, 3, 3).to(_DT), E.to(_DT))
+            K_src.reshape(B * N, 3, 3).to(_DT), E.to(_DT), valid)
 
 
 def photometric_residual(target: torch.Tensor, source: torch.Tensor, depth: torch.Tensor, K_tgt: torch.Tensor,
-                         K_src: torch.Tensor, E: torch.Tensor, T_src_tgt: torch.Tensor) -> torch.Tensor:
+                         K_src: torch.Tensor, E: torch.Tensor, T_src_tgt: torch.Tensor,
+                         valid: torch.Tensor | None = None) -> torch.Tensor:
     """[B]: the mean absolute grey-level difference between the target pixels and the source at
     their reprojection under ``T_src_tgt`` [B,4,4], over the pixels that land inside the source and
-    in front of it, averaged over the cameras."""
+    in front of it (and, with ``valid``, that are valid in both frames), averaged over the cameras."""
     with torch.no_grad():
-        return _residual(*_flatten(target, source, depth, K_tgt, K_src, E), T_src_tgt.to(_DT))
+        return _residual(*_flatten(target, source, depth, K_tgt, K_src, E, valid), T_src_tgt.to(_DT))
 
 
-def _align_from(gray_t, gray_s, depth, K_tgt, K_src, E, T0, levels: int, iters: int, huber: float) -> torch.Tensor:
+def _align_from(gray_t, gray_s, depth, K_tgt, K_src, E, valid, T0, levels: int, iters: int,
+                huber: float) -> torch.Tensor:
     """One coarse-to-fine Gauss-Newton run from T0 [B,4,4]; inputs already flattened [B·N, ...]."""
     BN, _, H, W = gray_t.shape
     B = T0.shape[0]
@@ -144,15 +157,19 @@ def _align_from(gray_t, gray_s, depth, K_tgt, K_src, E, T0, levels: int, iters: 
         gt = F.interpolate(gray_t, size=(h, w), mode="area") if s > 1 else gray_t
         gs = F.interpolate(gray_s, size=(h, w), mode="area") if s > 1 else gray_s
         d = F.interpolate(depth, size=(h, w), mode="area") if s > 1 else depth
+        # a coarse pixel is valid where all of its fine pixels are (the ego body's edge stays out)
+        val = (F.interpolate(valid, size=(h, w), mode="area") > 1 - 1e-6).to(_DT) if s > 1 else valid
         Kt, Ks = _scaled_K(K_tgt, w / W, h / H), _scaled_K(K_src, w / W, h / H)
-        src = torch.cat([gs, _gradients(gs)], 1)  # grey level and its gradient, sampled together
+        # grey level, its gradient and where both are clean of invalid pixels (eroded by the gradient's
+        # stencil), sampled together; a sample is used only if all four of its neighbours are clean
+        src = torch.cat([gs, _gradients(gs), _eroded(val)], 1)
         P = backproject(d, Kt)  # [BN,3,hw]
-        gt = gt.reshape(BN, -1)
+        gt, val_t = gt.reshape(BN, -1), val.reshape(BN, -1) > 0.5
         for _ in range(iters):
             T_cam = (Einv @ T[:, None] @ E).reshape(BN, 4, 4)
             Ps, u, v = _reproject(P, T_cam, Ks)
             samp, inside = _sample(src, u, v)
-            ok = inside & (Ps[:, 2] > 1e-3)
+            ok = inside & (Ps[:, 2] > 1e-3) & val_t & (samp[:, 3] > 1 - 1e-6)  # valid in the target and at the source
             r = samp[:, 0] - gt  # [BN,n]
             X, Y, Z = Ps[:, 0], Ps[:, 1], Ps[:, 2].clamp_min(1e-3)
             fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]
@@ -182,13 +199,17 @@ def _align_from(gray_t, gray_s, depth, K_tgt, K_src, E, T0, levels: int, iters: 
 @torch.compiler.disable
 def align_ego_motion(target: torch.Tensor, source: torch.Tensor, depth: torch.Tensor, K_tgt: torch.Tensor,
                      K_src: torch.Tensor, E: torch.Tensor, starts: Sequence[torch.Tensor], levels: int = 4,
-                     iters: int = 5, huber: float = 0.05) -> tuple[torch.Tensor, torch.Tensor]:
+                     iters: int = 5, huber: float = 0.05,
+                     valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The ego motion T_src_tgt [B,4,4] (float64) that aligns the source frames to the target's.
 
     target, source [B,N,3,H,W] RGB in [0,1]; depth [B,N,H,W] the target's, metres (sky: any large
     value); K_tgt, K_src [B,N,3,3]; E [B,N,4,4] = T_ego_cam; starts: motions [B,4,4] to start from
     (at least one).  ``levels`` pyramid levels (1/2^(levels-1) ... 1 of the size), ``iters`` Gauss-
-    Newton steps each; ``huber`` the robust threshold in grey levels (0..1).
+    Newton steps each; ``huber`` the robust threshold in grey levels (0..1).  ``valid`` [B,N,H,W]
+    (optional; > 0.5 = valid): the pixels that show the scene, the same in both frames (0 on the ego
+    vehicle's own body, the ``occ`` mask, which moves with the rig and so pulls the motion towards
+    none): a target pixel is read only where it is valid and lands on a valid source pixel.
 
     Returns (T_src_tgt [B,4,4] float64, its photometric residual [B]): per pair the start whose
     alignment has the lowest ``photometric_residual``.
@@ -198,7 +219,7 @@ def align_ego_motion(target: torch.Tensor, source: torch.Tensor, depth: torch.Te
     if levels < 1 or iters < 1:
         raise ValueError(f"align_ego_motion: levels and iters must be >= 1, got {levels}, {iters}")
     with torch.no_grad(), torch.autocast(device_type=target.device.type, enabled=False):
-        flat = _flatten(target, source, depth, K_tgt, K_src, E)
+        flat = _flatten(target, source, depth, K_tgt, K_src, E, valid)
         best = best_r = None
         for T0 in starts:
             T = _align_from(*flat, T0.to(_DT), levels, iters, huber)

@@ -131,7 +131,7 @@ class ScaledTruth(torch.nn.Module):
         super().__init__()
         self.scale = scale
 
-    def forward(self, images, K, E):
+    def forward(self, images, K, E, with_pose=True, ego_body=None):
         return {"depth": [self.scale * (2.0 + 150.0 * images.mean(dim=3, keepdim=True))],
                 "T_src_tgt": torch.eye(4).expand(images.shape[0], 4, 4).clone()}
 

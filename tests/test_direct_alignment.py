@@ -134,6 +134,69 @@ def test_swapped_frames_give_the_inverse_motion(pairs):
     assert err.mean() < 5.0, err.mean()
 
 
+def _with_ego_body(b, rows=8, sub=slice(0, 8)):
+    """The pairs ``sub`` with an ego body painted over the bottom ``rows`` of every camera in both frames
+    (a 4-px checkerboard, fixed to the rig as a car's hood is; depth 1.5 m there) -> (painted images
+    [B,2,N,3,H,W], depth [B,N,H,W], body [B,N,1,H,W] 1 = body)."""
+    images = b["images"][sub].clone()
+    B, G, N = images.shape[:3]
+    body = torch.zeros(B, N, 1, H, W)
+    body[..., H - rows:, :] = 1
+    yy, xx = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    hood = ((((yy // 4) + (xx // 4)) % 2) * 0.6 + 0.2).float().expand(B, N, 3, H, W)
+    on = body.bool().expand(B, N, 3, H, W)
+    for g in range(G):
+        images[:, g] = torch.where(on, hood, images[:, g])
+    depth = torch.where(body[:, :, 0].bool(), torch.full_like(b["exact"][sub], 1.5), b["exact"][sub])
+    return images, depth, body
+
+
+def test_the_ego_body_is_not_read(pairs):
+    """The ego vehicle's body (DDAD's self-occlusion mask, ``occ``) moves with the rig, so read as scene
+    it pulls the motion towards none: on 8 pairs with a painted hood over the bottom 8 rows, the
+    forward translation comes out at 0.43x the truth's (median, measured).  Told the body (``valid``),
+    the alignment must not read it at all: the motion is the same, to rounding, whatever the hood
+    shows (the clean images under the same mask), and close to the truth (measured 3.5 cm/frame
+    mean).  Catches the mask applied to the target pixels only (a target pixel landing on the
+    source's hood, bilinear or through the gradient's stencil, still reads it), or not applied."""
+    b, truth = pairs
+    sub = slice(0, 8)
+    images, depth, body = _with_ego_body(b, sub=sub)
+    K, E, B = b["K"][sub], b["E"][sub], 8
+    valid = body[:, :, 0] < 0.5
+
+    def align(imgs, valid=None):
+        T, _ = align_ego_motion(imgs[:, 0], imgs[:, 1], depth, K[:, 0], K[:, 1], E, _starts(B), valid=valid)
+        return T.numpy()
+
+    T_read = align(images)
+    assert np.median(T_read[:, 0, 3] / truth[sub, 0, 3]) < 0.7
+    T_masked = align(images, valid)
+    np.testing.assert_allclose(T_masked, align(b["images"][sub], valid), rtol=0, atol=1e-9)
+    err = 100 * np.linalg.norm(T_masked[:, :3, 3] - truth[sub, :3, 3], axis=1)
+    assert err.mean() < 5.0, err
+
+
+def test_the_model_passes_the_ego_body_to_the_alignment(pairs):
+    """SemiSMD's ``ego_body`` (1 = body, the batch's ``occ``) reaches the alignment as the pixels NOT to
+    read: with it, the painted hood and the clean images give one motion; without it they differ.
+    Catches the mask not passed, or its polarity inverted (only the hood read)."""
+    b, truth = pairs
+    sub = slice(0, 4)
+    images, depth, body = _with_ego_body(b, sub=sub)
+    depth = depth.float()[:, None, :, None].expand(-1, 2, -1, -1, -1, -1)  # [B,G,N,1,H,W]
+    K, E = b["K"][sub], b["E"][sub]
+    m = _model(pose_refine="direct")
+    zero = torch.zeros(4, 3)
+    _, t_hood = m._refine_pose(zero, zero, images, depth, K, E, ego_body=body)
+    _, t_clean = m._refine_pose(zero, zero, b["images"][sub], depth, K, E, ego_body=body)
+    _, t_read = m._refine_pose(zero, zero, images, depth, K, E)
+    torch.testing.assert_close(t_hood, t_clean, rtol=0, atol=1e-6)
+    assert float((t_read - t_clean).abs().max()) > 0.05
+    err = 100 * np.linalg.norm(t_hood.numpy() - truth[sub, :3, 3], axis=1)
+    assert err.mean() < 5.0, err  # the scene read, not the hood (which alone gives no motion)
+
+
 def _model(**kw) -> SemiSMD:
     torch.manual_seed(0)
     return SemiSMD(ModelConfig(min_depth=0.1, max_depth=80.0, sam_encoder="tiny", stst_channels=32, stst_height=4,

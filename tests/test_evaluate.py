@@ -50,7 +50,7 @@ class ColumnModel(torch.nn.Module):
         super().__init__()
         self.a, self.b = a, b
 
-    def forward(self, images, K, E):
+    def forward(self, images, K, E, with_pose=True, ego_body=None):
         B, G, N, _, h, w = images.shape
         u = torch.arange(w, dtype=torch.float32)
         d = (self.a + self.b * u).expand(B, G, N, 1, h, w).clone()
@@ -60,7 +60,7 @@ class ColumnModel(torch.nn.Module):
 class ImageModel(torch.nn.Module):
     """depth = 2 + 150 * (mean RGB of the pixel): a prediction a reference can recompute from the batch."""
 
-    def forward(self, images, K, E):
+    def forward(self, images, K, E, with_pose=True, ego_body=None):
         d = 2.0 + 150.0 * images.mean(dim=3, keepdim=True)
         return {"depth": [d], "T_src_tgt": torch.eye(4).expand(images.shape[0], 4, 4).clone()}
 
@@ -163,6 +163,27 @@ def test_flip_post_processing_blends_the_mirrored_pass_as_surrounddepth():
                        EvalSpec(CAMS, max_depths=(200.0,), flip=True))
     assert flipped.metrics["val/all/abs_rel"] != direct.metrics["val/all/abs_rel"]
     assert torch.allclose(flip_post_process(torch.ones(3, W), torch.ones(3, W)), torch.ones(3, W))
+
+
+def test_predict_gives_the_model_the_ego_body_and_asks_no_motion_of_the_mirrored_pass():
+    """The batch's ``occ`` (the ego body, DDAD) reaches the model (the direct alignment must not read
+    those pixels), and the mirrored pass, whose motion is not used, is run without the pose (the
+    alignment would cost a second time for nothing).  Catches the mask dropped on the way."""
+    from pipeline.train.evaluate import predict
+
+    seen = []
+
+    class Spy(ColumnModel):
+        def forward(self, images, K, E, with_pose=True, ego_body=None):
+            seen.append((with_pose, ego_body))
+            return super().forward(images, K, E)
+
+    batch = dict(_batches(n_batches=1, B=1)[0])
+    batch["occ"] = torch.zeros(1, len(CAMS), 1, H, W)
+    batch["occ"][..., -3:, :] = 1
+    predict(Spy(), batch, flip=True)
+    assert len(seen) == 2 and seen[0][0] is True and seen[0][1] is batch["occ"]
+    assert seen[1][0] is False
 
 
 def test_mosaics_show_the_same_fixed_samples_whatever_the_worker_interleaving(tmp_path):
@@ -409,7 +430,7 @@ class ScaledOracle(torch.nn.Module):
         super().__init__()
         self.scale, self.T = scale, T
 
-    def forward(self, images, K, E):
+    def forward(self, images, K, E, with_pose=True, ego_body=None):
         d = self.scale * (2.0 + 150.0 * images.mean(dim=3, keepdim=True))
         return {"depth": [d], "T_src_tgt": self.T.expand(images.shape[0], 4, 4).clone()}
 

@@ -315,6 +315,23 @@ def test_gradient_accumulation_counts(tmp_path, shards):
     assert res.mlflow_run_id is None
 
 
+def test_training_gives_the_model_the_batchs_ego_body(tmp_path, shards, monkeypatch):
+    """The training step passes the batch's ``occ`` (the ego body; zeros where a dataset has none) to
+    the model, whose direct alignment must not read those pixels (tests/test_direct_alignment.py)."""
+    from semismd.model import SemiSMD
+
+    seen, forward = [], SemiSMD.forward
+
+    def spy(self, images, K, E, with_pose=True, ego_body=None):
+        seen.append(None if ego_body is None else tuple(ego_body.shape))
+        return forward(self, images, K, E, with_pose=with_pose, ego_body=ego_body)
+
+    monkeypatch.setattr(SemiSMD, "forward", spy)
+    res = tr.run(_cfg(tmp_path, shards / "one", run="body", train={"epochs": 1}, tracking={"enabled": False}))
+    assert res.step == 1 and seen
+    assert all(s is not None and len(s) == 5 and s[0] == 1 and s[2] == 1 for s in seen), seen
+
+
 def test_train_max_minutes_ends_the_run_at_the_step_that_spends_it(tmp_path, shards, capsys):
     """A budget of 60 microseconds is spent by the first step whatever the machine's load: training
     stops there (not at the 12 steps of its 4 epochs) and the run ends as at its last step, saved.

@@ -326,12 +326,12 @@ def predict(model: torch.nn.Module, batch: dict, *, flip: bool = False,
     does; the network reads K only for fx/W, unchanged by a mirror, and E only for the pose, which
     is taken from the direct pass)."""
     with autocast():
-        out = model(batch["images"], batch["K"], batch["E"])
+        out = model(batch["images"], batch["K"], batch["E"], ego_body=batch.get("occ"))
     depth = out["depth"][0][:, 0].float()
     if flip:
         w = batch["images"].shape[-1]
         with autocast():
-            out_f = model(batch["images"].flip(-1), flip_intrinsics(batch["K"], w), batch["E"])
+            out_f = model(batch["images"].flip(-1), flip_intrinsics(batch["K"], w), batch["E"], with_pose=False)
         back = out_f["depth"][0][:, 0].float().flip(-1)
         depth = 1.0 / flip_post_process(1.0 / depth, 1.0 / back)
     return depth, out["T_src_tgt"]
@@ -379,7 +379,9 @@ def evaluate(model: torch.nn.Module, loader, accelerator, spec: EvalSpec, *, ste
     """Evaluate ``model`` (un-wrapped) on this rank's batches of ``loader`` (evaluation mode);
     collective: every rank calls it, one all-reduce (two with several ranks) at the end.
 
-    model(images [B,2,N,3,H,W], K, E) -> {"depth": [[B,2,N,1,H,W], ...], "T_src_tgt": [B,4,4]}.
+    model(images [B,2,N,3,H,W], K, E, with_pose=True, ego_body=occ [B,N,1,H,W] or None)
+    -> {"depth": [[B,2,N,1,H,W], ...], "T_src_tgt": [B,4,4]} (with_pose=False: the mirrored pass, whose
+    motion is not read).
     Rank 0 writes the mosaics of the fixed samples to ``vis_dir/step-<step>/<key>.png``.
     """
     device = accelerator.device

@@ -683,7 +683,7 @@ class Training:
             t_compute = time.perf_counter()
             self.window.data_time += t_compute - t_data
             with self.acc.accumulate(self.model):
-                outputs = self.model(batch["images"], batch["K"], batch["E"])
+                outputs = self.model(batch["images"], batch["K"], batch["E"], ego_body=batch.get("occ"))
                 with self.acc.autocast():
                     total, terms = self.loss_fn(outputs, batch, self.sam, step=step)
                 pose_terms = _pose_terms(outputs, batch)

@@ -321,17 +321,20 @@ class SemiSMD(nn.Module):
             raise ValueError(f"SemiSMD: images must be RGB in [0,1], got values in [{lo.item():.3g}, {hi.item():.3g}]")
 
     def _refine_pose(self, axisangle: torch.Tensor, translation: torch.Tensor, images: torch.Tensor,
-                     depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                     depth: torch.Tensor, K: torch.Tensor, E: torch.Tensor,
+                     ego_body: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``pose_refine='direct'``: the pose net's (axisangle, translation) [B,3] -> the aligned motion's,
         each component clamped to the pose bounds, with the pose net's gradient (straight through).
         depth: the predicted [B,G,N,1,H,W] metres (frame 0, the target's, is used, without gradient).
+        ego_body: [B,N,1,H,W] 1 = the ego vehicle's body (``occ``), pixels the alignment does not read.
         A pair whose alignment fails (not finite) keeps the pose net's motion."""
         cfg = self.cfg
         B = axisangle.shape[0]
         T_net = pose_vec_to_mat(axisangle.detach().double(), translation.detach().double())
         starts = [T_net] + forward_starts(B, cfg.pose_refine_starts, images.device)
+        valid = None if ego_body is None else ego_body.detach()[:, :, 0] < 0.5
         T, _ = align_ego_motion(images[:, 0], images[:, 1], depth[:, 0, :, 0].detach(), K[:, 0], K[:, 1], E,
-                                starts, levels=cfg.pose_refine_levels, iters=cfg.pose_refine_iters)
+                                starts, levels=cfg.pose_refine_levels, iters=cfg.pose_refine_iters, valid=valid)
         aa = matrix_to_axis_angle(T[:, :3, :3]).clamp(-cfg.pose_max_rotation, cfg.pose_max_rotation)
         t = T[:, :3, 3].clamp(-cfg.pose_max_translation, cfg.pose_max_translation)
         ok = (torch.isfinite(aa).all(-1) & torch.isfinite(t).all(-1))[:, None]
@@ -339,7 +342,8 @@ class SemiSMD(nn.Module):
         t = torch.where(ok, t.float(), translation.detach())
         return aa + (axisangle - axisangle.detach()), t + (translation - translation.detach())
 
-    def forward(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, with_pose: bool = True) -> dict:
+    def forward(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor, with_pose: bool = True,
+                ego_body: torch.Tensor | None = None) -> dict:
         """images [B,G,N,3,H,W] in [0,1], K [B,G,N,3,3], E [B,N,4,4] (T_ego_cam) -> dict:
 
         * ``disp``: list of [B,G,N,1,H/2^s,W/2^s] sigmoid disparity (float32): one full-size map
@@ -351,7 +355,9 @@ class SemiSMD(nn.Module):
           without a graph, which the semantic loss reuses for the target frame.
 
         ``with_pose=False`` (inference of depth only) skips the pose network: the dict then has
-        only ``disp`` and ``depth`` (and ``sam``), which do not depend on it.
+        only ``disp`` and ``depth`` (and ``sam``), which do not depend on it.  ``ego_body`` [B,N,1,H,W]
+        (optional, the batch's ``occ``; 1 = the ego vehicle's own body): the direct alignment
+        (``pose_refine='direct'``) does not read those pixels; nothing else uses it.
         """
         self._check_inputs(images, K, E)
         cfg = self.cfg
@@ -384,7 +390,8 @@ class SemiSMD(nn.Module):
         with torch.autocast(device_type=images.device.type, enabled=False):
             axisangle, translation = axisangle.float(), translation.float()
             if cfg.pose_refine == "direct":
-                axisangle, translation = self._refine_pose(axisangle, translation, images, depth_out[0], K, E)
+                axisangle, translation = self._refine_pose(axisangle, translation, images, depth_out[0], K, E,
+                                                           ego_body)
             T_src_tgt = pose_vec_to_mat(axisangle, translation)
             T_cam = camera_motion_from_ego(T_src_tgt, E.float())
         return {"disp": disp_out, "depth": depth_out, "axisangle": axisangle, "translation": translation,
