@@ -115,6 +115,9 @@ def test_bad_inputs_are_refused():
         model(images, K[:, 0], E)
     with pytest.raises(ValueError, match="E must be"):
         model(images, K, E[:, :5])
+    occ = torch.zeros(images.shape[0], images.shape[2], 1, *images.shape[-2:])
+    with pytest.raises(ValueError, match="ego_body must be"):  # the occ's bit-packed or squeezed layout
+        model(images, K, E, ego_body=occ[:, :, 0])
     with pytest.raises(ValueError, match=r"in \[0,1\]"):
         model(images * 255, K, E)
     with pytest.raises(ValueError, match="N=5"):

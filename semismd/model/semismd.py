@@ -301,7 +301,8 @@ class SemiSMD(nn.Module):
             raise RuntimeError("SemiSMD.sam_features: the model was built with use_sam=False (no SAM encoder)")
         return self.sam(images)
 
-    def _check_inputs(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor) -> None:
+    def _check_inputs(self, images: torch.Tensor, K: torch.Tensor, E: torch.Tensor,
+                      ego_body: torch.Tensor | None = None) -> None:
         cfg = self.cfg
         if images.dim() != 6 or images.shape[3] != 3:
             raise ValueError(f"SemiSMD: images must be [B,G,N,3,H,W], got {tuple(images.shape)}")
@@ -316,6 +317,9 @@ class SemiSMD(nn.Module):
             raise ValueError(f"SemiSMD: K must be [B={B},G={G},N={N},3,3], got {tuple(K.shape)}")
         if E.shape != (B, N, 4, 4):
             raise ValueError(f"SemiSMD: E must be [B={B},N={N},4,4], got {tuple(E.shape)}")
+        if ego_body is not None and ego_body.shape != (B, N, 1, H, W):
+            raise ValueError(f"SemiSMD: ego_body must be [B={B},N={N},1,H={H},W={W}] (the batch's occ), "
+                             f"got {tuple(ego_body.shape)}")
         lo, hi = torch.aminmax(images.detach())
         if lo < -1e-3 or hi > 1 + 1e-3:
             raise ValueError(f"SemiSMD: images must be RGB in [0,1], got values in [{lo.item():.3g}, {hi.item():.3g}]")
@@ -359,7 +363,7 @@ class SemiSMD(nn.Module):
         (optional, the batch's ``occ``; 1 = the ego vehicle's own body): the direct alignment
         (``pose_refine='direct'``) does not read those pixels; nothing else uses it.
         """
-        self._check_inputs(images, K, E)
+        self._check_inputs(images, K, E, ego_body)
         cfg = self.cfg
         B, G, N, _, H, W = images.shape
         M = B * G * N
