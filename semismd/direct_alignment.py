@@ -141,16 +141,12 @@ def photometric_residual(target: torch.Tensor, source: torch.Tensor, depth: torc
         return _residual(*_flatten(target, source, depth, K_tgt, K_src, E, valid), T_src_tgt.to(_DT))
 
 
-def _align_from(gray_t, gray_s, depth, K_tgt, K_src, E, valid, T0, levels: int, iters: int,
-                huber: float) -> torch.Tensor:
-    """One coarse-to-fine Gauss-Newton run from T0 [B,4,4]; inputs already flattened [B·N, ...]."""
+def _pyramid(gray_t, gray_s, depth, K_tgt, K_src, valid, levels: int) -> list[tuple]:
+    """The coarse-to-fine levels of the flattened inputs, built once for every start: per level
+    (source intrinsics, the source's grey level / gradient / clean-validity stack, the target's
+    points [BN,3,hw], the target's grey level [BN,hw] and validity [BN,hw] bool)."""
     BN, _, H, W = gray_t.shape
-    B = T0.shape[0]
-    N = BN // B
-    J_ego = ego_to_camera_jacobian(E)  # [B,N,6,6]
-    Einv = invert_se3(E)
-    eye6 = torch.eye(6, dtype=_DT, device=T0.device)
-    T = T0
+    out = []
     for level in reversed(range(levels)):
         s = 2 ** level
         h, w = max(H // s, 2), max(W // s, 2)
@@ -163,8 +159,19 @@ def _align_from(gray_t, gray_s, depth, K_tgt, K_src, E, valid, T0, levels: int, 
         # grey level, its gradient and where both are clean of invalid pixels (eroded by the gradient's
         # stencil), sampled together; a sample is used only if all four of its neighbours are clean
         src = torch.cat([gs, _gradients(gs), _eroded(val)], 1)
-        P = backproject(d, Kt)  # [BN,3,hw]
-        gt, val_t = gt.reshape(BN, -1), val.reshape(BN, -1) > 0.5
+        out.append((Ks, src, backproject(d, Kt), gt.reshape(BN, -1), val.reshape(BN, -1) > 0.5))
+    return out
+
+
+def _align_from(pyramid: list[tuple], E, T0, iters: int, huber: float) -> torch.Tensor:
+    """One coarse-to-fine Gauss-Newton run from T0 [B,4,4] over :func:`_pyramid`'s levels."""
+    B, N = E.shape[:2]
+    BN = B * N
+    J_ego = ego_to_camera_jacobian(E)  # [B,N,6,6]
+    Einv = invert_se3(E)
+    eye6 = torch.eye(6, dtype=_DT, device=T0.device)
+    T = T0
+    for Ks, src, P, gt, val_t in pyramid:
         for _ in range(iters):
             T_cam = (Einv @ T[:, None] @ E).reshape(BN, 4, 4)
             Ps, u, v = _reproject(P, T_cam, Ks)
@@ -220,9 +227,11 @@ def align_ego_motion(target: torch.Tensor, source: torch.Tensor, depth: torch.Te
         raise ValueError(f"align_ego_motion: levels and iters must be >= 1, got {levels}, {iters}")
     with torch.no_grad(), torch.autocast(device_type=target.device.type, enabled=False):
         flat = _flatten(target, source, depth, K_tgt, K_src, E, valid)
+        gray_t, gray_s, d, Kt, Ks, E64, val = flat
+        pyramid = _pyramid(gray_t, gray_s, d, Kt, Ks, val, levels)
         best = best_r = None
         for T0 in starts:
-            T = _align_from(*flat, T0.to(_DT), levels, iters, huber)
+            T = _align_from(pyramid, E64, T0.to(_DT), iters, huber)
             r = _residual(*flat, T)
             r = torch.where(torch.isfinite(r) & torch.isfinite(T).all(-1).all(-1), r, torch.full_like(r, float("inf")))
             if best is None:
