@@ -444,36 +444,57 @@ def test_builder_workers_die_with_a_killed_parent_and_publish_nothing(tmp_path):
                 os.kill(w, signal.SIGKILL)
 
 
+# jobs/build_shards.py with the synthetic world's build patched to park at its second sample (the
+# first shard published, the second's temporary file open) until the test kills it; nothing else patched.
+_PARKED_BUILD = """
+import os, runpy, sys, time
+from pathlib import Path
+from pipeline.sources.synthetic import SyntheticWorld
+marker, real, calls = Path(sys.argv[1]), SyntheticWorld.build, [0]
+def build(self, spec):
+    calls[0] += 1
+    if calls[0] == 2:
+        marker.write_text(str(os.getpid()))
+        time.sleep(600)  # parked: the test kills it
+    return real(self, spec)
+SyntheticWorld.build = build
+sys.argv = sys.argv[2:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
 def test_a_second_build_of_the_same_folder_is_refused_while_the_first_runs(tmp_path):
     """Two launches of one build (an operator's double start, two benchmarks sharing a shard set):
     the second is refused with exit 2 and a message naming the folder and the first build's pid,
     and removes nothing (before, its start-up sweep removed the first's temporary shards
     mid-write).  Then the first is killed with kill -9: the kernel drops its lock, and the next
-    build of the folder runs, finishes what the first left and the set verifies."""
+    build of the folder runs, finishes what the first left and the set verifies.  The first build
+    is parked mid-set (``_PARKED_BUILD``), so the second always meets it running, however loaded the
+    machine (a first build left to run raced the second's imports and sometimes won)."""
     import signal
     import time
 
-    out = tmp_path / "out"
+    out, marker = tmp_path / "out", tmp_path / "parked"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    # 32 samples at 128x192: long enough that the second launch (its imports take seconds) meets the
-    # first still building (16 at 96x160 were done before it: the guard below caught that)
-    args = [sys.executable, "jobs/build_shards.py", "synthetic", "--out", str(out), "--scenes", "8",
-            "--frames-per-scene", "4", "--height", "128", "--width", "192", "--samples-per-shard", "1",
+    args = [sys.executable, "jobs/build_shards.py", "synthetic", "--out", str(out), "--scenes", "2",
+            "--frames-per-scene", "2", "--height", "64", "--width", "96", "--samples-per-shard", "1",
             "--no-progress"]
-    first = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen([sys.executable, "-c", _PARKED_BUILD, str(marker), *args[1:]], cwd=REPO, env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 180
-        while not _published(out):  # the first is building
+        deadline = time.monotonic() + 300
+        while not marker.exists():  # the first is building its second sample
             assert first.poll() is None and time.monotonic() < deadline, first.stderr.read()
             time.sleep(0.05)
+        assert int(marker.read_text()) == first.pid
         before = sorted(p.name for p in out.iterdir())
-        second = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
-        assert first.poll() is None, "the first build ended before the second was tried: the test proves nothing"
+        assert len(_published(out)) == 1 and any(".tmp-" in n for n in before), before  # mid-set, mid-shard
+        second = subprocess.run(args, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+        assert first.poll() is None, first.stderr.read()
         assert second.returncode == 2, second.stderr
         assert str(out) in second.stderr and f"pid {first.pid}" in second.stderr, second.stderr
         after = set(p.name for p in out.iterdir())
-        # each file there before is still there, or (a shard the first was writing) published by the first
-        lost = [n for n in before if n not in after and n.split(".tmp-")[0] not in after]
+        lost = [n for n in before if n not in after]
         assert not lost, f"the refused build removed files of the running one: {lost}"
         os.kill(first.pid, signal.SIGKILL)  # the lock must not outlive its holder
         first.wait(timeout=30)
