@@ -38,7 +38,7 @@ if ! "$PY" -c "import torch, semismd, pipeline, accelerate, mlflow, webdataset" 
 fi
 
 # The CUDA tests, listed wherever this runs (they skip cleanly without a GPU).
-"$PY" -m pytest -q -m cuda --collect-only -p no:cacheprovider tests/ 2>/dev/null | grep '::' > "$OUT/cuda_tests.txt"
+"$PY" -m pytest -q -m cuda -n 0 --collect-only -p no:cacheprovider tests/ 2>/dev/null | grep '::' > "$OUT/cuda_tests.txt"
 log "CUDA tests ($(wc -l < "$OUT/cuda_tests.txt")):"
 sed 's/^/    /' "$OUT/cuda_tests.txt"
 
@@ -66,7 +66,7 @@ if [ "$DRY" = "1" ]; then
     log "1/3 CUDA tests: skipped (dry run)"
 else
     log "1/3 CUDA tests"
-    timeout 200 "$PY" -m pytest -q -m cuda -p no:cacheprovider -rA --junitxml="$OUT/cuda_tests.xml" tests/ \
+    timeout 200 "$PY" -m pytest -q -m cuda -n 0 -p no:cacheprovider -rA --junitxml="$OUT/cuda_tests.xml" tests/ \
         > "$OUT/cuda_tests.log" 2>&1
     log "    pytest exit code $? ($(tail -1 "$OUT/cuda_tests.log"))"
 fi
