@@ -133,7 +133,8 @@ def test_bad_inputs_are_refused():
                                          ("sam_chunk", -1), ("sam_crop_to_content", 1), ("sam_grad_checkpoint", "yes"),
                                          ("pose_correlation_radius", -1), ("pose_correlation_radius", True),
                                          ("pose_correlation_radius", 1.5), ("pose_correlation_levels", 0),
-                                         ("pose_correlation_levels", 6), ("pose_correlation_levels", True)])
+                                         ("pose_correlation_levels", 6), ("pose_correlation_levels", True),
+                                         ("pose_detach_features", 1)])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"ModelConfig\\..*{field}"):
         ModelConfig(**{field: value})
@@ -167,6 +168,35 @@ def test_the_zero_pose_head_gets_a_gradient_at_the_first_step():
     out = model(*make_batch(1, seed=3))
     ((out["translation"] - torch.tensor([1.0, 0.0, 0.0])) ** 2).sum().backward()
     assert model.pose.head[-1].weight.grad.abs().max() > 0 and model.pose.head[-1].bias.grad.abs().max() > 0
+
+
+@pytest.mark.parametrize("refine", ["none", "direct"])
+def test_a_detached_pose_net_trains_itself_and_not_the_depth_network(refine):
+    """model.pose_detach_features: a loss on the motion alone reaches every pose-net weight and no
+    weight of the encoder, adapter, STST or depth decoder; without it, it reaches them too (the
+    paper's joint training); every output is the same either way.  Catches the option not applied
+    (it would then change nothing), a level left attached, and a detach on the depth's own path."""
+    images, K, E = make_batch(1, seed=3)
+    grads, outs = {}, {}
+    for detach in (False, True):
+        torch.manual_seed(0)
+        model = SemiSMD(ModelConfig(**SMALL, pose_refine=refine, pose_detach_features=detach)).train()
+        with torch.no_grad():
+            model.pose.head[-1].weight.normal_(0, 1e-3)  # as after the first step (the zero head blocks it)
+        out = model(images, K, E)
+        (out["translation"].abs().sum() + out["axisangle"].abs().sum()).backward()
+        grads[detach] = {n: (p.grad is not None and bool(p.grad.abs().sum() > 0))
+                         for n, p in model.named_parameters() if p.requires_grad}
+        outs[detach] = out
+    for key in ("translation", "axisangle", "T_cam"):
+        torch.testing.assert_close(outs[True][key], outs[False][key], rtol=0, atol=0)
+    torch.testing.assert_close(outs[True]["depth"][0], outs[False]["depth"][0], rtol=0, atol=0)
+    pose = [n for n in grads[True] if n.startswith("pose.") and n.endswith("weight")]
+    assert pose and all(grads[True][n] and grads[False][n] for n in pose)
+    for prefix in ("encoder.", "adapter.", "stst.", "depth_decoder."):
+        reached = [n for n, g in grads[True].items() if n.startswith(prefix) and g]
+        assert not reached, reached
+        assert any(g for n, g in grads[False].items() if n.startswith(prefix)), prefix
 
 
 def test_every_trainable_parameter_gets_a_gradient(trained_step):

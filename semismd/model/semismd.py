@@ -155,6 +155,13 @@ class ModelConfig:
     benchmark): the paper's pose net predicts one motion for every pair (45 cm/frame held out, what
     the training mean scores); with the alignment 7.6-8.2 cm, and the depth ends lower; with the
     exact depth the alignment alone recovers the synthetic motion to ~1.4 cm/frame."""
+    pose_detach_features: bool = False
+    """True: an OPTION THAT CHANGES THE METHOD: the pose net reads the encoder/STST and depth-decoder
+    features without a gradient back into them, so its loss trains the pose net alone, not the shared
+    encoder, STST and depth decoder (the paper trains them jointly).  With ``pose_refine='direct'`` the
+    pose net only proposes one of the alignment's starts, and the straight-through gradient it gets is
+    that of the aligned motion, not of its own; this keeps that gradient out of the depth.  The values
+    of every output are the same either way."""
     pose_refine_levels: int = 4
     """Pyramid levels of the alignment (4: 1/8, 1/4, 1/2, 1 of the image)."""
     pose_refine_iters: int = 5
@@ -187,7 +194,7 @@ class ModelConfig:
                 bad(name, "must be a positive integer")
         if self.stst_channels % self.stst_heads:
             bad("stst_channels", f"must be divisible by stst_heads ({self.stst_heads})")
-        for name in ("use_stst", "use_sam", "use_depth_in_pose"):
+        for name in ("use_stst", "use_sam", "use_depth_in_pose", "pose_detach_features"):
             if not isinstance(getattr(self, name), bool):
                 bad(name, "must be a bool")
         if self.depth_head not in _DEPTH_HEADS:
@@ -389,7 +396,11 @@ class SemiSMD(nn.Module):
         extra = {} if seg is None else {"sam": seg.reshape(B, G, N, *seg.shape[1:])}
         if not with_pose:
             return {"disp": disp_out, "depth": depth_out, **extra}
-        axisangle, translation = self.pose(feats, dec_feats if cfg.use_depth_in_pose else None, E, (H, W),
+        pose_feats, pose_dec = feats, (dec_feats if cfg.use_depth_in_pose else None)
+        if cfg.pose_detach_features:
+            pose_feats = [f.detach() for f in pose_feats]
+            pose_dec = None if pose_dec is None else [f.detach() for f in pose_dec]
+        axisangle, translation = self.pose(pose_feats, pose_dec, E, (H, W),
                                            images=images if cfg.pose_input == "pixels" else None)
         with torch.autocast(device_type=images.device.type, enabled=False):
             axisangle, translation = axisangle.float(), translation.float()
