@@ -74,9 +74,8 @@ def _gradients(g: torch.Tensor) -> torch.Tensor:
 
 def _eroded(valid: torch.Tensor) -> torch.Tensor:
     """[M,1,h,w] {0,1} -> 1 where the pixel and its 8 neighbours are valid (the gradient's stencil and the
-    bilinear sample's four)."""
-    if bool(valid.min() > 0.5):
-        return valid
+    bilinear sample's four). An all-valid mask comes back all ones (the pool pads with -inf), so no
+    shortcut is needed, and none is taken: testing for one would sync the host once per level on a GPU."""
     return 1.0 - F.max_pool2d(1.0 - valid, 3, stride=1, padding=1)
 
 

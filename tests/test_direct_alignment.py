@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.loader import collate
 from pipeline.sources.synthetic import SyntheticWorld
-from semismd.direct_alignment import align_ego_motion, ego_to_camera_jacobian
+from semismd.direct_alignment import _eroded, align_ego_motion, ego_to_camera_jacobian
 from semismd.model import ModelConfig, SemiSMD
 
 H, W = 64, 96
@@ -175,6 +175,23 @@ def test_the_ego_body_is_not_read(pairs):
     np.testing.assert_allclose(T_masked, align(b["images"][sub], valid), rtol=0, atol=1e-9)
     err = 100 * np.linalg.norm(T_masked[:, :3, 3] - truth[sub, :3, 3], axis=1)
     assert err.mean() < 5.0, err
+
+
+def test_the_validity_erosion_is_scipys_and_keeps_the_image_border():
+    """The source validity loses every pixel within one of an invalid one (the gradient's stencil),
+    and nothing else: not the image's border (an all-valid mask, every synthetic batch's, must come
+    back whole, or the alignment silently drops the border rows). Against scipy's binary erosion
+    with a 3x3 element and the outside counted valid. Catches zero padding (the border eroded), a
+    2x2 or a cross-shaped element, and an erosion not applied."""
+    from scipy.ndimage import binary_erosion
+
+    rng = np.random.default_rng(0)
+    masks = [np.ones((9, 13), bool), rng.random((9, 13)) > 0.15, np.ones((9, 13), bool)]
+    masks[2][0, 0] = masks[2][4, 6] = False
+    for m in masks:
+        got = _eroded(torch.from_numpy(m.astype(np.float64))[None, None])[0, 0].numpy() > 0.5
+        want = binary_erosion(m, structure=np.ones((3, 3), bool), border_value=1)
+        np.testing.assert_array_equal(got, want)
 
 
 def test_the_model_passes_the_ego_body_to_the_alignment(pairs):
