@@ -181,15 +181,22 @@ def _align_from(pyramid: list[tuple], E, T0, iters: int, huber: float) -> torch.
             fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]
             gx, gy = samp[:, 1], samp[:, 2]
             # dI/dP through the projection, then dP/d(w_c, t_c) = [-[P]x, I]: dI.(w x P) = w.(P x dI)
-            dI = torch.stack([gx * fx / Z, gy * fy / Z, -(gx * fx * X + gy * fy * Y) / (Z * Z)], -1)  # [BN,n,3]
-            Jc = torch.cat([torch.cross(Ps.transpose(1, 2), dI, dim=-1), dI], -1)  # [BN,n,6]
-            Jr = Jc.reshape(B, N, -1, 6) @ J_ego  # [B,N,n,6]: d r / d (w, t) of the ego
+            ix, iy = gx * fx / Z, gy * fy / Z
+            iz = -(ix * X + iy * Y) / Z
+            # d r / d (w_c, t_c) of the camera [BN,n,6]: (P x dI, dI)
+            Jc = torch.stack([Y * iz - Z * iy, Z * ix - X * iz, X * iy - Y * ix, ix, iy, iz], -1)
             a = r.abs()
             wgt = ok.to(_DT) * torch.where(a < huber, torch.ones_like(a), huber / a.clamp_min(1e-12))
-            wgt, rr = wgt.reshape(B, N, -1), r.reshape(B, N, -1)
-            A = (Jr.transpose(-1, -2) @ (wgt[..., None] * Jr)).sum(1)  # [B,6,6]
-            g = (Jr.transpose(-1, -2) @ (wgt * rr)[..., None]).sum(1)[..., 0]  # [B,6]
-            n = wgt.sum((1, 2)).clamp_min(1.0)
+            # each camera's normal equations [BN,6,6] / [BN,6], then through (w_c, t_c) = J (w, t) into
+            # the ego's, summed over the cameras: J^T (Jc^T W Jc) J, the same sum as over the pixels'
+            # ego-frame rows (Jc J) but with the 6x6 product once per camera instead of once per pixel
+            JcW = Jc * wgt[..., None]
+            A_c = (JcW.transpose(1, 2) @ Jc).reshape(B, N, 6, 6)
+            g_c = (JcW.transpose(1, 2) @ r[..., None]).reshape(B, N, 6, 1)
+            J_t = J_ego.transpose(-1, -2)
+            A = (J_t @ A_c @ J_ego).sum(1)  # [B,6,6]
+            g = (J_t @ g_c).sum(1)[..., 0]  # [B,6]
+            n = wgt.reshape(B, -1).sum(-1).clamp_min(1.0)
             A, g = A / n[:, None, None], g / n[:, None]
             damp = 1e-3 * torch.diagonal(A, dim1=-2, dim2=-1).mean(-1) + 1e-9
             delta = -torch.linalg.solve(A + damp[:, None, None] * eye6, g)
@@ -205,8 +212,8 @@ def _align_from(pyramid: list[tuple], E, T0, iters: int, huber: float) -> torch.
 @torch.compiler.disable
 def align_ego_motion(target: torch.Tensor, source: torch.Tensor, depth: torch.Tensor, K_tgt: torch.Tensor,
                      K_src: torch.Tensor, E: torch.Tensor, starts: Sequence[torch.Tensor], levels: int = 4,
-                     iters: int = 5, huber: float = 0.05,
-                     valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                     iters: int = 5, huber: float = 0.05, valid: torch.Tensor | None = None,
+                     batch_pixels: int = 1 << 18) -> tuple[torch.Tensor, torch.Tensor]:
     """The ego motion T_src_tgt [B,4,4] (float64) that aligns the source frames to the target's.
 
     target, source [B,N,3,H,W] RGB in [0,1]; depth [B,N,H,W] the target's, metres (sky: any large
@@ -218,7 +225,11 @@ def align_ego_motion(target: torch.Tensor, source: torch.Tensor, depth: torch.Te
     none): a target pixel is read only where it is valid and lands on a valid source pixel.
 
     Returns (T_src_tgt [B,4,4] float64, its photometric residual [B]): per pair the start whose
-    alignment has the lowest ``photometric_residual``.
+    alignment has the lowest ``photometric_residual``.  ``batch_pixels``: how many target pixels
+    (B·N·H·W per start) one batched pass may hold: the starts that fit run together (the results are
+    the same; at 64x96, 6 cameras, 4 starts, B=1 on a CPU, measured 1.6x faster than one start after
+    another); where one start alone is over it (384x640: 1.5 M) they run one at a time, since batching
+    them there costs S times the memory (2.2 GiB against 0.7 at 4 starts) and was no faster on a CPU.
     """
     if not starts:
         raise ValueError("align_ego_motion: give at least one start")
@@ -226,17 +237,24 @@ def align_ego_motion(target: torch.Tensor, source: torch.Tensor, depth: torch.Te
         raise ValueError(f"align_ego_motion: levels and iters must be >= 1, got {levels}, {iters}")
     with torch.no_grad(), torch.autocast(device_type=target.device.type, enabled=False):
         flat = _flatten(target, source, depth, K_tgt, K_src, E, valid)
-        gray_t, gray_s, d, Kt, Ks, E64, val = flat
-        pyramid = _pyramid(gray_t, gray_s, d, Kt, Ks, val, levels)
-        best = best_r = None
-        for T0 in starts:
-            T = _align_from(pyramid, E64, T0.to(_DT), iters, huber)
-            r = _residual(*flat, T)
-            r = torch.where(torch.isfinite(r) & torch.isfinite(T).all(-1).all(-1), r, torch.full_like(r, float("inf")))
-            if best is None:
-                best, best_r = T, r
-            else:
-                better = r < best_r
-                best = torch.where(better[:, None, None], T, best)
-                best_r = torch.where(better, r, best_r)
-        return best, best_r
+        # the starts batched, as S·B pairs (start-major: pair s·B + b is start s of pair b), as many at
+        # once as fit in ``batch_pixels``: one pass of each operation instead of one per start where
+        # the images are small (there the calls' overhead dominates); one at a time where they are not
+        S, B = len(starts), E.shape[0]
+        per_start = flat[0].numel()  # B·N·H·W
+        chunk = max(1, min(S, batch_pixels // max(per_start, 1)))
+        Ts, rs = [], []
+        for i in range(0, S, chunk):
+            k = min(chunk, S - i)
+            rep = [x.repeat(k, *([1] * (x.dim() - 1))) for x in flat]
+            pyramid = _pyramid(*rep[:5], rep[6], levels)
+            T0 = torch.cat([T.to(device=target.device, dtype=_DT) for T in starts[i:i + k]])
+            T = _align_from(pyramid, rep[5], T0, iters, huber)
+            Ts.append(T)
+            rs.append(_residual(*rep, T))
+        T, r = torch.cat(Ts), torch.cat(rs)
+        r = torch.where(torch.isfinite(r) & torch.isfinite(T).all(-1).all(-1), r, torch.full_like(r, float("inf")))
+        # per pair the lowest residual; on a tie (or when none is finite) the earliest start
+        pick = r.reshape(S, B).argmin(0)
+        idx = pick * B + torch.arange(B, device=target.device)
+        return T[idx], r[idx]

@@ -50,9 +50,10 @@ def _starts(B: int, xs=(0.0, 1.0, -1.0)) -> list[torch.Tensor]:
     return out
 
 
-def _align(b, depth, xs=(0.0, 1.0, -1.0), target=0, source=1, iters=5):
+def _align(b, depth, xs=(0.0, 1.0, -1.0), target=0, source=1, iters=5, batch_pixels=1 << 18):
     T, r = align_ego_motion(b["images"][:, target], b["images"][:, source], depth, b["K"][:, target],
-                            b["K"][:, source], b["E"], _starts(depth.shape[0], xs), iters=iters)
+                            b["K"][:, source], b["E"], _starts(depth.shape[0], xs), iters=iters,
+                            batch_pixels=batch_pixels)
     return T.numpy(), r
 
 
@@ -99,13 +100,16 @@ def test_exact_depth_converges_in_two_steps_a_level(pairs):
     assert err.mean() < 2.5, err.mean()
 
 
-def test_the_starts_matter_and_the_lowest_residual_wins(pairs):
+@pytest.mark.parametrize("batch_pixels", [1, 1 << 30], ids=["one_start_at_a_time", "starts_batched"])
+def test_the_starts_matter_and_the_lowest_residual_wins(pairs, batch_pixels):
     """From no motion alone some fast or backward pairs end in a wrong minimum (measured 23.5 cm mean, 4
     pairs over 50 cm); adding +-1 m starts recovers them: the selection keeps each pair's lowest
-    residual (inverted, it keeps the wrong minima)."""
+    residual (inverted, it keeps the wrong minima).  Both ways of running the starts: one after
+    another, and all 32 pairs x 3 starts in one batch, where a pair's result taken from another pair's
+    or another start's row (a wrong index into the batch) gives the wrong minima back."""
     b, truth = pairs
-    T0, r0 = _align(b, b["exact"], xs=(0.0,))
-    T3, r3 = _align(b, b["exact"])
+    T0, r0 = _align(b, b["exact"], xs=(0.0,), batch_pixels=batch_pixels)
+    T3, r3 = _align(b, b["exact"], batch_pixels=batch_pixels)
     e0 = 100 * np.linalg.norm(T0[:, :3, 3] - truth[:, :3, 3], axis=1)
     e3 = 100 * np.linalg.norm(T3[:, :3, 3] - truth[:, :3, 3], axis=1)
     assert (e0 > 50).sum() >= 2 and e3.max() < 15.0, (np.sort(e0)[-4:], e3.max())
