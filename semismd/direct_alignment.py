@@ -243,15 +243,18 @@ def align_ego_motion(target: torch.Tensor, source: torch.Tensor, depth: torch.Te
         S, B = len(starts), E.shape[0]
         per_start = flat[0].numel()  # B·N·H·W
         chunk = max(1, min(S, batch_pixels // max(per_start, 1)))
+        pyramid = _pyramid(*flat[:5], flat[6], levels)  # once for every start (its levels repeated below)
+
+        def rep(x: torch.Tensor, k: int) -> torch.Tensor:
+            return x if k == 1 else x.repeat(k, *([1] * (x.dim() - 1)))
+
         Ts, rs = [], []
         for i in range(0, S, chunk):
             k = min(chunk, S - i)
-            rep = [x.repeat(k, *([1] * (x.dim() - 1))) for x in flat]
-            pyramid = _pyramid(*rep[:5], rep[6], levels)
             T0 = torch.cat([T.to(device=target.device, dtype=_DT) for T in starts[i:i + k]])
-            T = _align_from(pyramid, rep[5], T0, iters, huber)
+            T = _align_from([tuple(rep(x, k) for x in level) for level in pyramid], rep(flat[5], k), T0, iters, huber)
             Ts.append(T)
-            rs.append(_residual(*rep, T))
+            rs.append(_residual(*(rep(x, k) for x in flat), T))
         T, r = torch.cat(Ts), torch.cat(rs)
         r = torch.where(torch.isfinite(r) & torch.isfinite(T).all(-1).all(-1), r, torch.full_like(r, float("inf")))
         # per pair the lowest residual; on a tie (or when none is finite) the earliest start
