@@ -167,6 +167,7 @@ def _align_from(pyramid: list[tuple], E, T0, iters: int, huber: float) -> torch.
     B, N = E.shape[:2]
     BN = B * N
     J_ego = ego_to_camera_jacobian(E)  # [B,N,6,6]
+    J_t = J_ego.transpose(-1, -2)
     Einv = invert_se3(E)
     eye6 = torch.eye(6, dtype=_DT, device=T0.device)
     T = T0
@@ -193,7 +194,6 @@ def _align_from(pyramid: list[tuple], E, T0, iters: int, huber: float) -> torch.
             JcW = Jc * wgt[..., None]
             A_c = (JcW.transpose(1, 2) @ Jc).reshape(B, N, 6, 6)
             g_c = (JcW.transpose(1, 2) @ r[..., None]).reshape(B, N, 6, 1)
-            J_t = J_ego.transpose(-1, -2)
             A = (J_t @ A_c @ J_ego).sum(1)  # [B,6,6]
             g = (J_t @ g_c).sum(1)[..., 0]  # [B,6]
             n = wgt.reshape(B, -1).sum(-1).clamp_min(1.0)

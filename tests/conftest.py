@@ -22,6 +22,28 @@ SMALL_WORLD = dict(scenes=2, frames_per_scene=3, height=64, width=96, seed=0, sp
 SMALL_SAMPLES_PER_SHARD = 2
 
 
+def _numprocesses_on_command_line(args) -> bool:
+    """Whether the command line (not addopts) sets xdist's worker count: -n N, -nN, --numprocesses[=N]."""
+    return any(a in ("-n", "--numprocesses") or a.startswith("--numprocesses=")
+               or (a.startswith("-n") and a[2:3].isalnum()) for a in map(str, args))
+
+
+def pytest_configure(config):
+    """The slow tier runs one test at a time: a ``-m`` that selects ``slow`` turns off addopts' two
+    workers (``-n 2``) unless ``-n`` is given on the command line.  Two of its multi-process training
+    runs side by side on two cores take twice as long each and can pass their timeouts.  (Runs
+    before xdist's own ``pytest_configure``, which is ``trylast`` and starts the workers.)"""
+    expr = config.option.markexpr or ""
+    if "slow" not in expr or "not slow" in expr:
+        return
+    if _numprocesses_on_command_line(config.invocation_params.args):
+        return
+    if getattr(config.option, "numprocesses", None):
+        config.option.numprocesses = 0
+        config.option.dist = "no"
+        config.option.tx = []
+
+
 def pytest_collection_modifyitems(config, items):
     cuda_items = [item for item in items if "cuda" in item.keywords]
     if not cuda_items:
