@@ -308,6 +308,51 @@ def test_interrupt_marks_run_killed(tmp_path, shards, monkeypatch, mlflow_uri):
     assert run.info.status == "KILLED"
 
 
+def test_a_second_sigterm_before_the_stop_is_acted_on_stops_at_once(tmp_path, shards, monkeypatch, mlflow_uri,
+                                                                     capsys):
+    """``StopSignal``: a first SIGTERM asks for a stop at the next step boundary (a checkpoint, exit 143:
+    tests/test_train_faults.py); a second one before that boundary stops at once (``RunKilled``): no
+    checkpoint, the MLflow run KILLED, exit 143 and a message saying how to continue.  Real signals to
+    this process, both from inside step 2's loss, so both arrive before the step's all-reduce.  Bugs
+    caught: the second signal only recorded (the run would save step 2 and end as a plain stop), the
+    run then marked FAILED or left RUNNING, the exit code."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("Python delivers signals to the main thread only; the StopSignal handler is not installed here")
+    real = tr.SemiSMDLoss.__call__
+    calls = {"n": 0}
+
+    def fake(self, *args, **kw):
+        out = real(self, *args, **kw)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGTERM)  # the handler raises here, before the step ends
+        return out
+
+    monkeypatch.setattr(tr.SemiSMDLoss, "__call__", fake)
+    recipe = tmp_path / "recipe.yaml"
+    recipe.write_text(tr.to_yaml(_cfg(tmp_path, shards / "one", run="twice", checkpoint={"every_steps": 1})))
+    before = signal.getsignal(signal.SIGTERM)
+    rc = tr.job_main(["--config", str(recipe)], recipe=recipe, shard_command=lambda s, p: "build")
+    err = capsys.readouterr().err
+    assert rc == 128 + signal.SIGTERM, err
+    assert "second SIGTERM" in err and "--resume auto" in err
+    assert signal.getsignal(signal.SIGTERM) == before  # the handler is removed again
+    assert calls["n"] == 2  # stopped inside step 2: no step after it
+    ckpts = sorted(p.name for p in (tmp_path / "runs" / "synthetic" / "twice" / "checkpoints").glob("step-*")
+                   if (p / "COMPLETE").is_file())
+    assert ckpts == ["step-00000001"]  # step 1's (checkpoint.every_steps 1), none of the step cut short
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri=mlflow_uri)
+    exp = client.get_experiment_by_name(f"test-{tmp_path.name}")
+    [run] = client.search_runs([exp.experiment_id])
+    assert run.info.status == "KILLED"
+
+
 def test_gradient_accumulation_counts(tmp_path, shards):
     res = tr.run(_cfg(tmp_path, shards / "three", run="acc", train={"epochs": 1, "grad_accum_steps": 2},
                       tracking={"enabled": False}))
