@@ -71,6 +71,7 @@ class Request:
     status: int = 0
     sent: int = 0  # response body bytes sent so far
     body: bytes = b""  # request body (PUT)
+    client_left: bool = False  # the client closed the connection before the body was all sent
 
 
 @dataclass
@@ -171,6 +172,10 @@ class FaultProxy:
                         self.wfile.write(chunk)
                         self.wfile.flush()
                         req.sent += len(chunk)
+                except ConnectionError:  # a reader that stops early hangs up mid-body (no proxy fault)
+                    req.client_left = True
+                    self.close_connection = True
+                    return
                 finally:
                     conn.close()
                 if cut:  # drop the connection mid-body, as a reset network would
