@@ -13,7 +13,7 @@ shards and ``--train.max_minutes`` learns the same: this module only calls the t
 
 Variants: ``full``, ``paper_pose`` (the motion is the pose net's, ``model.pose_refine=none``: the
 paper's form, without the direct alignment the recipe uses), ``no_stst``, ``no_sam``, ``no_dm``,
-``no_curvature``, ``no_depth``, ``depth_only`` (the sparse depth loss alone), any named ablation of ``jobs/configs/ablations/`` (e.g. ``t3-1``), and
+``no_curvature`` (with a 200-step warm-up: see ``VARIANTS``), ``no_depth``, ``depth_only`` (the sparse depth loss alone), any named ablation of ``jobs/configs/ablations/`` (e.g. ``t3-1``), and
 ``NAME=key=value;key=value`` for an ad-hoc variant (``lr2e4=optim.lr=2e-4``).
 
 ``--repeats N`` trains every variant N times, interleaved (``full, depth_only, full, depth_only``):
@@ -64,7 +64,10 @@ VARIANTS = {
     "no_stst": ["--set", "model.use_stst=false"],
     "no_sam": ["--set", "model.use_sam=false", "--set", "loss.use_semantic=false"],
     "no_dm": ["--set", "model.use_depth_in_pose=false"],
-    "no_curvature": ["--set", "loss.use_curvature=false"],
+    # and a 200-step warm-up: with the recipe's 32 the depth collapsed to its lower bound within 10-60 steps
+    # on seeds 0, 1 and 2 (the curvature term is what holds it off; docs/decisions.md), so the row would
+    # measure a collapse, not the term
+    "no_curvature": ["--set", "loss.use_curvature=false", "--set", "schedule.warmup_min_steps=200"],
     "no_depth": ["--set", "loss.use_depth=false"],
     "depth_only": ["--set", "loss.use_curvature=false", "--set", "loss.use_reprojection=false",
                    "--set", "loss.use_semantic=false"],
