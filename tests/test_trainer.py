@@ -261,7 +261,9 @@ def test_resume_continues_run_and_matches_uninterrupted(tmp_path, shards, capsys
         tr.run(_cfg(tmp_path, shards / "three", run="split", **over2))
 
 
-def _patched_loss(monkeypatch, bad_steps=None, raise_at=None, exc=None):
+def _patched_loss(monkeypatch, bad_steps=None, raise_at=None, exc=None, act_at=None, act=None):
+    """The loss, with ``exc`` raised at call ``raise_at``, ``act()`` run at call ``act_at`` (0-based) and the
+    totals of ``bad_steps`` made NaN.  Returns the call counter ``{"n": calls so far}``."""
     real = tr.SemiSMDLoss.__call__
     calls = {"n": 0}
 
@@ -271,11 +273,14 @@ def _patched_loss(monkeypatch, bad_steps=None, raise_at=None, exc=None):
         calls["n"] += 1
         if raise_at is not None and i == raise_at:
             raise exc
+        if act_at is not None and i == act_at:
+            act()
         if bad_steps is not None and (bad_steps == "all" or i in bad_steps):
             total = total * float("nan")
         return total, terms
 
     monkeypatch.setattr(tr.SemiSMDLoss, "__call__", fake)
+    return calls
 
 
 def test_nonfinite_steps_are_skipped_counted_and_stop_the_run(tmp_path, shards, monkeypatch):
@@ -321,18 +326,12 @@ def test_a_second_sigterm_before_the_stop_is_acted_on_stops_at_once(tmp_path, sh
 
     if threading.current_thread() is not threading.main_thread():
         pytest.skip("Python delivers signals to the main thread only; the StopSignal handler is not installed here")
-    real = tr.SemiSMDLoss.__call__
-    calls = {"n": 0}
 
-    def fake(self, *args, **kw):
-        out = real(self, *args, **kw)
-        calls["n"] += 1
-        if calls["n"] == 2:
-            os.kill(os.getpid(), signal.SIGTERM)
-            os.kill(os.getpid(), signal.SIGTERM)  # the handler raises here, before the step ends
-        return out
+    def two_sigterms():
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGTERM)  # the handler raises here, before the step ends
 
-    monkeypatch.setattr(tr.SemiSMDLoss, "__call__", fake)
+    calls = _patched_loss(monkeypatch, act_at=1, act=two_sigterms)
     recipe = tmp_path / "recipe.yaml"
     recipe.write_text(tr.to_yaml(_cfg(tmp_path, shards / "one", run="twice", checkpoint={"every_steps": 1})))
     before = signal.getsignal(signal.SIGTERM)
